@@ -1,0 +1,1 @@
+"""star: see docs/star.md."""
