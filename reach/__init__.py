@@ -1,0 +1,20 @@
+"""reach: sound reachability bounds for feed-forward ReLU networks.
+
+    import reach
+    net = reach.Network.from_torch(module)
+    out = reach.bounds(net, reach.Box(lower, upper), domain="deeppoly")   # a reach.Box
+
+Domains by name in `reach.DOMAINS`; every bound is sound for the network as torch evaluates it
+in float32 and float64 unless `sound=False` (see docs/reach.md). `reach` imports nothing from
+the other packages of this project.
+"""
+
+from .box import Box
+from .domains import DOMAINS, DeepPoly, Domain, Interval, Result, Zonotope, bounds, get_domain, register_domain
+from .network import Affine, Network, NetworkFormatError
+
+__all__ = [
+    "Box", "Network", "Affine", "NetworkFormatError",
+    "DOMAINS", "Domain", "Result", "bounds", "get_domain", "register_domain",
+    "Interval", "Zonotope", "DeepPoly",
+]
