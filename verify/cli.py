@@ -1,0 +1,438 @@
+"""`verify`: audit a STAR run and decide network properties from the command line.
+
+    verify pair RUN --from I --to J [--domain D]     Definition 1 for (G_I, G_J)
+    verify audit RUN [--domain D] [--json]           Definition 3, condition by condition
+    verify bounds MODEL --box BOX [--domain D ...]   output bounds per domain, timed
+    verify vnnlib MODEL.onnx PROP.vnnlib [--timeout S] [--result FILE]
+
+Exit codes: 0 every check holds / unsat; 1 some check violated / sat; 2 unknown or timeout;
+3 bad input (a one-line `verify: error: FILE: problem` on stderr, never a traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import reach
+from reach import Box, Network, NetworkFormatError
+from reach.onnx import OnnxImportError, load_onnx
+from reach.vnnlib import VnnlibError, read_vnnlib
+
+from . import definitions as defs
+from .run import RunFormatError, load_run
+
+EXIT_HOLDS, EXIT_VIOLATED, EXIT_UNKNOWN, EXIT_BAD_INPUT = 0, 1, 2, 3
+_EXIT = {"holds": EXIT_HOLDS, "unsat": EXIT_HOLDS, "violated": EXIT_VIOLATED, "sat": EXIT_VIOLATED}
+
+
+class InputError(Exception):
+    """A user mistake: reported as one line, exit code 3."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # argparse exits 2 on usage errors; 2 means "unknown" here
+        self.print_usage(sys.stderr)
+        print(f"verify: error: {message}", file=sys.stderr)
+        sys.exit(EXIT_BAD_INPUT)
+
+
+def _domain(name: str) -> str:
+    if name not in reach.DOMAINS:
+        raise argparse.ArgumentTypeError(f"unknown domain {name!r}; available: {', '.join(sorted(reach.DOMAINS))}")
+    return name
+
+
+def _positive(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {s!r}") from None
+    if not (v > 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {s!r}")
+    return v
+
+
+def _exit_of(verdicts: list[str]) -> int:
+    if any(v in ("violated", "sat") for v in verdicts):
+        return EXIT_VIOLATED
+    if all(v in ("holds", "unsat") for v in verdicts):
+        return EXIT_HOLDS
+    return EXIT_UNKNOWN
+
+
+def _table(rows: list[list[str]]) -> str:
+    """Rows of cells, every column but the last padded to its widest cell."""
+    if not rows:
+        return ""
+    ncol = max(len(r) for r in rows)
+    widths = [max(len(r[c]) for r in rows if c < len(r)) for c in range(ncol - 1)]
+    out = []
+    for r in rows:
+        cells = [c.ljust(widths[i]) if i < len(r) - 1 else c for i, c in enumerate(r)]
+        out.append("  ".join(cells).rstrip())
+    return "\n".join(out)
+
+
+def _vec(v) -> list[float]:
+    return [float(x) for x in torch.as_tensor(v).reshape(-1).tolist()]
+
+
+def _fmt(v) -> str:
+    return "(" + ", ".join(f"{x:.6g}" for x in _vec(v)) + ")"
+
+
+# ---------------------------------------------------------------------------------------- pair
+def _pair_result(run, i: int, j: int, args) -> defs.PairResult:
+    part = run.partition
+    for k in (i, j):
+        if not 0 <= k < len(part):
+            raise InputError(f"{run.path / 'partition.json'}: no partition {k} (it has {len(part)} boxes, 0..{len(part) - 1})")
+    return defs.pairwise_reachability(
+        run.model, part.box(i), part.box(j), args.domain, timeout=args.timeout, max_leaves=args.max_leaves,
+        tau1=args.tau1, tau2=args.tau2,
+    )
+
+
+def _pair_detail(r: defs.PairResult) -> str:
+    if r.verdict == "holds":
+        return "F_k(psi, G_j) in G_j for every psi in G_i (proved)"
+    if r.verdict == "violated":
+        return f"psi = {_fmt(r.state)} in G_i predicts {_fmt(r.successor)} outside G_j"
+    return r.note or "neither proved nor refuted within the limits"
+
+
+def _ratio_detail(r: defs.PairResult, tau1: float, tau2: float) -> str:
+    vol = ", ".join(f"{k} {100 * v:.1f}%" for k, v in sorted(r.volumes.items()))
+    return (f"V(F(G_i) ∩ G_j) / V(F(G_i)) = {r.ratio:.4f} (tau1 {tau1}, tau2 {tau2}); "
+            f"share of V(G_i) by leaf verdict: {vol or 'none'}")
+
+
+def _pair_json(r: defs.PairResult, i: int, j: int) -> dict:
+    return {
+        "from": i, "to": j, "verdict": r.verdict,
+        "state": _vec(r.state) if r.state is not None else None,
+        "successor": _vec(r.successor) if r.successor is not None else None,
+        "output_bounds": r.output_bounds.to_dict() if r.output_bounds is not None else None,
+        "ratio": r.ratio, "ratio_verdict": r.ratio_verdict, "volume_fractions": r.volumes,
+        "seconds": r.seconds, "note": r.note,
+        "stats": {k: v for k, v in r.stats.items() if isinstance(v, (int, float, str, bool))},
+    }
+
+
+def cmd_pair(args) -> int:
+    run = load_run(args.run)
+    r = _pair_result(run, args.from_, args.to, args)
+    if args.json:
+        print(json.dumps({"domain": args.domain, **_pair_json(r, args.from_, args.to)}, indent=2))
+    else:
+        head = f"G_{args.from_} -> G_{args.to}"
+        print(_table([
+            ["reachability", head, r.verdict, _pair_detail(r)],
+            ["ratio", head, r.ratio_verdict or "-", _ratio_detail(r, args.tau1, args.tau2)],
+            ["time", "", f"{r.seconds:.3f} s", f"domain {args.domain}"],
+        ]))
+    return _EXIT.get(r.verdict, EXIT_UNKNOWN)
+
+
+# ---------------------------------------------------------------------------------------- audit
+def cmd_audit(args) -> int:
+    run = load_run(args.run)
+    part = run.partition
+    checks: list[dict] = []
+
+    def add(cond: int, what: str, verdict: str, detail: str, **data):
+        checks.append({"condition": cond, "check": what, "verdict": verdict, "detail": detail, **data})
+
+    rep = defs.partition_check(part.boxes, part.low, part.high)
+    add(1, "partition", "holds" if rep.holds else "violated", rep.describe(part.names),
+        overlaps=[[i, j] for i, j, _ in rep.overlaps], outside=rep.outside,
+        gap=rep.gap.to_dict() if rep.gap is not None else None)
+
+    if not run.episodes:
+        add(2, "trajectories", "unknown", "goal_sequences.json holds no episode: conditions 2-4 not checked")
+    pairs_done: dict[tuple[int, int], defs.PairResult] = {}
+    for e, ep in enumerate(run.episodes):
+        rep2 = defs.distinct_goals(ep.goals)
+        if rep2:
+            a, b, g = rep2[0]
+            add(2, f"ep {e} goals", "violated", f"partition {g} is chosen at steps {a} and {b}" +
+                (f" (+{len(rep2) - 1} more repeats)" if len(rep2) > 1 else ""), episode=e, repeats=rep2)
+        else:
+            add(2, f"ep {e} goals", "holds", f"{len(ep.goals)} goals, distinct partitions", episode=e)
+        for i, j in zip(ep.goals, ep.goals[1:]):
+            if (i, j) not in pairs_done:
+                try:
+                    pairs_done[(i, j)] = _pair_result(run, i, j, args)
+                except defs.Unavailable as err:
+                    pairs_done[(i, j)] = defs.PairResult("unknown", note=str(err))
+            r = pairs_done[(i, j)]
+            add(3, f"ep {e} {i} -> {j}", r.verdict, _pair_detail(r), episode=e, **_pair_json(r, i, j))
+        if ep.goals:
+            if ep.task_goal is None:
+                add(4, f"ep {e} reward", "unknown", "no task_goal saved for this episode", episode=e)
+            else:
+                g = ep.goals[-1]
+                rb = defs.reward_epsilon(part.box(g), ep.task_goal, ep.final_state_psi)
+                bad = args.max_epsilon is not None and rb.epsilon > args.max_epsilon
+                limit = f" > --max-epsilon {args.max_epsilon}" if bad else (
+                    f" <= --max-epsilon {args.max_epsilon}" if args.max_epsilon is not None else "")
+                add(4, f"ep {e} reward", "violated" if bad else "holds",
+                    f"epsilon = {rb.epsilon:.6g}{limit} on G_{g} (r in [{rb.r_range[0]:.6g}, {rb.r_range[1]:.6g}], "
+                    f"reference: {rb.reference})", episode=e, goal=g, epsilon=rb.epsilon, r_range=list(rb.r_range))
+
+    verdicts = [c["verdict"] for c in checks]
+    counts = {v: verdicts.count(v) for v in ("holds", "violated", "unknown")}
+    code = _exit_of(verdicts)
+    if args.json:
+        print(json.dumps({"run": str(run.path), "domain": args.domain, "checks": checks,
+                          "summary": counts, "exit_code": code}, indent=2))
+    else:
+        rows = [[f"({c['condition']})", c["check"], c["verdict"], c["detail"]] for c in checks]
+        print(_table(rows))
+        overall = {EXIT_HOLDS: "reachability-aware", EXIT_VIOLATED: "NOT reachability-aware",
+                   EXIT_UNKNOWN: "undecided"}[code]
+        print(f"summary: {len(checks)} checks: {counts['holds']} hold, {counts['violated']} violated, "
+              f"{counts['unknown']} unknown; abstraction {overall} (domain {args.domain})")
+    return code
+
+
+# ---------------------------------------------------------------------------------------- bounds
+def _load_network(path: str) -> Network:
+    p = Path(path)
+    if p.suffix.lower() == ".onnx":
+        return load_onnx(p)
+    return Network.load(p)
+
+
+def _parse_box(spec: str, n: int) -> Box:
+    """--box: a JSON file or inline JSON, either {"lower": [...], "upper": [...]} or [[lo, hi], ...]."""
+    p = Path(spec)
+    where = spec if len(spec) < 60 else spec[:57] + "..."
+    text = spec
+    if not spec.lstrip().startswith(("{", "[")):
+        where = str(p)
+        try:
+            text = p.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            raise InputError(f"{p}: no such box file (give a JSON file or inline JSON)") from None
+        except (OSError, UnicodeDecodeError) as e:
+            raise InputError(f"{p}: cannot read the box file ({type(e).__name__})") from None
+    try:
+        d = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise InputError(f"{where}: the box is not valid JSON ({e.msg} at line {e.lineno})") from None
+    try:
+        if isinstance(d, list):
+            if not all(isinstance(r, list) and len(r) == 2 for r in d):
+                raise ValueError("a list box must be [[lower, upper], ...]")
+            box = Box([r[0] for r in d], [r[1] for r in d])
+        else:
+            box = Box.from_dict(d)
+    except (ValueError, TypeError) as e:
+        raise InputError(f"{where}: bad box: {e}") from None
+    if box.lower.dim() != 1:
+        raise InputError(f"{where}: expected a single box, got shape {tuple(box.shape)}")
+    if box.dim != n:
+        raise InputError(f"{where}: the box has dimension {box.dim} but the model has {n} inputs")
+    return box
+
+
+def cmd_bounds(args) -> int:
+    net = _load_network(args.model)
+    box = _parse_box(args.box, net.input_dim)
+    rows, out = [], []
+    for name in args.domain or sorted(reach.DOMAINS):
+        t0 = time.perf_counter()
+        b = reach.bounds(net, box, name)
+        dt = time.perf_counter() - t0
+        rows.append([name, f"{dt * 1000:.1f} ms", " ".join(f"[{l:.6g}, {u:.6g}]" for l, u in zip(_vec(b.lower), _vec(b.upper)))])
+        out.append({"domain": name, "seconds": dt, "lower": _vec(b.lower), "upper": _vec(b.upper)})
+    if args.json:
+        print(json.dumps({"model": args.model, "box": box.to_dict(), "bounds": out}, indent=2))
+    else:
+        print(_table([["domain", "time", "output bounds"]] + rows))
+    return EXIT_HOLDS
+
+
+# ---------------------------------------------------------------------------------------- vnnlib
+def _ort_session(path: str):
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    return ort.InferenceSession(path, sess_options=opts, providers=["CPUExecutionProvider"])
+
+
+def _float32_inside(x: np.ndarray, box: Box) -> np.ndarray:
+    """x rounded to float32 and nudged to stay within the box's float32-representable interior."""
+    lo, hi = box.lower.numpy(), box.upper.numpy()
+    x32 = np.clip(x, lo, hi).astype(np.float32)
+    up = np.nextafter(x32, np.float32(np.inf))
+    down = np.nextafter(x32, np.float32(-np.inf))
+    x32 = np.where(x32.astype(np.float64) < lo, up, x32)
+    x32 = np.where(x32.astype(np.float64) > hi, down, x32)
+    return x32
+
+
+def _unsafe(y: np.ndarray, polys) -> bool:
+    y = y.astype(np.float64)
+    return any(bool(np.all(A.numpy() @ y <= b.numpy())) for A, b in polys)
+
+
+def recheck_counterexample(session, shape, x, box: Box, polys):
+    """(x32, y) when onnxruntime confirms that x (moved into the box in float32) is unsafe, else None."""
+    x32 = _float32_inside(np.asarray(x, dtype=np.float64).reshape(-1), box)
+    if not bool(box.contains(torch.from_numpy(x32.astype(np.float64)))):
+        return None
+    name = session.get_inputs()[0].name
+    y = np.asarray(session.run(None, {name: x32.reshape(shape)})[0], dtype=np.float64).reshape(-1)
+    return (x32, y) if _unsafe(y, polys) else None
+
+
+def _result_text(verdict: str, x=None, y=None) -> str:
+    if verdict != "sat":
+        return verdict + "\n"
+    lines = [f"(X_{i} {float(v)!r})" for i, v in enumerate(x)] + [f"(Y_{i} {float(v)!r})" for i, v in enumerate(y)]
+    return "sat\n(" + "\n ".join(lines) + ")\n"
+
+
+def decide_vnnlib(model: str, prop: str, timeout: float | None, domain: str) -> tuple[str, object, object, dict]:
+    """(verdict, x, y, info): verdict in sat / unsat / timeout / unknown. Input errors raise."""
+    t0 = time.perf_counter()
+    deadline = t0 + timeout if timeout else None
+    net = load_onnx(model)
+    spec = read_vnnlib(prop)
+    if spec.n_inputs != net.input_dim or spec.n_outputs != net.output_dim:
+        raise InputError(f"{prop}: declares {spec.n_inputs} inputs and {spec.n_outputs} outputs but {model} "
+                         f"has {net.input_dim} inputs and {net.output_dim} outputs")
+    check = getattr(reach, "check", None)
+    LinearProperty = getattr(reach, "LinearProperty", None)
+    if check is None or LinearProperty is None:
+        return "unknown", None, None, {"note": "reach.check / reach.LinearProperty are not available"}
+    session = _ort_session(model)
+    shape = net.meta.get("input_shape") or [1, net.input_dim]
+    info = {"cases": len(spec.cases), "holds": 0, "leaves": 0, "unconfirmed": 0, "load_s": time.perf_counter() - t0}
+    undecided = False
+    for box, polys in spec.cases:
+        left = None if deadline is None else deadline - time.perf_counter()
+        if left is not None and left <= 0:
+            return "timeout", None, None, info
+        r = check(net, box, LinearProperty(polys), domain, timeout=left)
+        info["leaves"] += int((r.stats or {}).get("leaves", 0)) if isinstance(getattr(r, "stats", None), dict) else 0
+        if r.verdict == "holds":
+            info["holds"] += 1
+        elif r.verdict == "violated" and r.counterexample is not None:
+            ok = recheck_counterexample(session, shape, torch.as_tensor(r.counterexample).double().numpy(), box, polys)
+            if ok is not None:
+                info["seconds"] = time.perf_counter() - t0
+                return "sat", ok[0], ok[1], info
+            info["unconfirmed"] += 1
+            undecided = True
+        else:
+            undecided = True
+    info["seconds"] = time.perf_counter() - t0
+    if not undecided:
+        return "unsat", None, None, info
+    if deadline is not None and time.perf_counter() >= deadline:
+        return "timeout", None, None, info
+    return "unknown", None, None, info
+
+
+def cmd_vnnlib(args) -> int:
+    try:
+        verdict, x, y, info = decide_vnnlib(args.model, args.property, args.timeout, args.domain)
+    except (InputError, NetworkFormatError, VnnlibError, OSError) as e:
+        if args.result:
+            _write_result(args.result, "error")
+        raise InputError(str(e)) from None
+    text = _result_text(verdict, x, y)
+    if args.result:
+        _write_result(args.result, text)
+    sys.stdout.write(text)
+    if args.verbose:
+        print(f"; {json.dumps(info)}", file=sys.stderr)
+    return {"unsat": EXIT_HOLDS, "sat": EXIT_VIOLATED}.get(verdict, EXIT_UNKNOWN)
+
+
+def _write_result(path: str, text: str) -> None:
+    try:
+        Path(path).write_text(text if text.endswith("\n") else text + "\n")
+    except OSError as e:
+        raise InputError(f"{path}: cannot write the result file ({e.strerror})") from None
+
+
+# ---------------------------------------------------------------------------------------- main
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="verify", description="Audit STAR runs and decide network properties (docs/verify.md).",
+                epilog="exit codes: 0 holds/unsat, 1 violated/sat, 2 unknown/timeout, 3 bad input")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    def common(q, default="deeppoly"):
+        q.add_argument("--domain", type=_domain, default=default,
+                       help=f"abstract domain, one of: {', '.join(sorted(reach.DOMAINS))} (default {default})")
+
+    def pair_opts(q):
+        q.add_argument("--timeout", type=_positive, default=None, help="seconds per pairwise check")
+        q.add_argument("--max-leaves", type=int, default=4096, help="input-splitting budget per check")
+        q.add_argument("--tau1", type=float, default=0.7, help="ratio at or above which a part reaches G_j")
+        q.add_argument("--tau2", type=float, default=0.01, help="ratio at or below which a part does not")
+        q.add_argument("--json", action="store_true", help="machine-readable output")
+
+    q = sub.add_parser("pair", help="pairwise reachability (Definition 1) for G_I -> G_J")
+    q.add_argument("run")
+    q.add_argument("--from", dest="from_", type=int, required=True, metavar="I")
+    q.add_argument("--to", type=int, required=True, metavar="J")
+    common(q)
+    pair_opts(q)
+    q.set_defaults(fn=cmd_pair)
+
+    q = sub.add_parser("audit", help="reachability-aware abstraction (Definition 3), condition by condition")
+    q.add_argument("run")
+    common(q)
+    pair_opts(q)
+    q.add_argument("--max-epsilon", type=float, default=None, help="fail condition (4) when epsilon exceeds this")
+    q.set_defaults(fn=cmd_audit)
+
+    q = sub.add_parser("bounds", help="output bounds of a model over a box, one row per domain")
+    q.add_argument("model", help="a reach network file (Network.save) or an .onnx file")
+    q.add_argument("--box", required=True, help='JSON file or inline JSON: {"lower": [...], "upper": [...]} or [[lo, hi], ...]')
+    q.add_argument("--domain", type=_domain, action="append", help="repeat for several (default: all)")
+    q.add_argument("--json", action="store_true")
+    q.set_defaults(fn=cmd_bounds)
+
+    q = sub.add_parser("vnnlib", help="decide a VNN-LIB property of an ONNX network")
+    q.add_argument("model")
+    q.add_argument("property")
+    q.add_argument("--timeout", type=_positive, default=None, help="seconds (VNN-COMP instance timeout)")
+    q.add_argument("--result", help="write the VNN-COMP result file here")
+    q.add_argument("--verbose", action="store_true", help="print statistics to stderr")
+    common(q)
+    q.set_defaults(fn=cmd_vnnlib)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.fn(args)
+    except (InputError, RunFormatError, NetworkFormatError, VnnlibError) as e:
+        print(f"verify: error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except defs.Unavailable as e:
+        print(f"verify: {e}; cannot decide", file=sys.stderr)
+        return EXIT_UNKNOWN
+    except KeyboardInterrupt:
+        print("verify: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
