@@ -60,9 +60,18 @@ def _mv2(A: torch.Tensor, x1: torch.Tensor, x2: torch.Tensor) -> tuple[torch.Ten
 class DeepPoly(Domain):
     name = "deeppoly"
 
-    def __init__(self, sound: bool = True, dtype: torch.dtype = torch.float64, refine_stable: bool = False):
+    def __init__(
+        self,
+        sound: bool = True,
+        dtype: torch.dtype = torch.float64,
+        refine_stable: bool = False,
+        concretize_every_layer: bool = True,
+    ):
         super().__init__(sound, dtype)
         self.refine_stable = refine_stable
+        # False gives plain back-substitution (CROWN-style): concretised on the input box only,
+        # not intersected with interval bounds; it can then be looser than interval.
+        self.concretize_every_layer = concretize_every_layer
 
     # ------------------------------------------------------------------ per-layer quantities
     def _stage(self, lo: torch.Tensor, hi: torch.Tensor):
@@ -130,7 +139,7 @@ class DeepPoly(Domain):
             else:
                 x1 = q.b - v
                 x2 = 2 * v
-            if i + 1 < k:  # concretise on x_{i+1}'s box (stage k-1 is the interval bound, known)
+            if i + 1 < k and self.concretize_every_layer:  # on x_{i+1}'s box (stage k-1: interval, known)
                 cw, w2 = state["stage"][i + 1]
                 s1, c1 = _mv2(lam, x1, cw)
                 s2, c2 = _mv2(P, x2, w2)
@@ -170,25 +179,43 @@ class DeepPoly(Domain):
         L = len(params)
         state = {"B": lo.shape[0], "eps": [], "v": [], "relax": [], "stage": [self._stage(lo, hi)]}
         x_lo, x_hi = lo, hi
+        ibp = (lo, hi)  # plain interval propagation alongside, intersected in at every layer
         layer_bounds: list[LayerBounds] = []
         linear = None
         for k, p in enumerate(params):
-            mag = self.magnitude(p, x_lo, x_hi) if self.sound else torch.zeros(x_lo.shape[0], p.n_out, dtype=self.dtype)
-            eps = self.network_error(p, mag)
-            state["eps"].append(eps if isinstance(eps, torch.Tensor) else torch.zeros_like(mag))
+            if self.sound:
+                mag = self.magnitude(p, x_lo, x_hi)
+                state["eps"].append(self.network_error(p, mag))
+            else:
+                mag = torch.zeros(x_lo.shape[0], p.n_out, dtype=self.dtype)
+                state["eps"].append(mag)
             state["v"].append(self._subst_error(p, mag))
             z_lo, z_hi = interval_affine(self, p, x_lo, x_hi, mag if self.sound else None)
+            if k > 0 and self.concretize_every_layer:
+                ibp = interval_affine(self, p, *ibp)
+                z_lo, z_hi = torch.maximum(z_lo, ibp[0]), torch.minimum(z_hi, ibp[1])
             last = k == L - 1
             if k > 0:
+                unstable = (z_lo < 0) & (z_hi > 0)
                 if last or not p.relu or self.refine_stable:
                     rows = torch.arange(p.n_out)
                 else:
-                    rows = torch.nonzero(((z_lo < 0) & (z_hi > 0)).any(dim=0)).flatten()
+                    rows = torch.nonzero(unstable.any(dim=0)).flatten()
                 if rows.numel():
                     best, lin = self._backsubstitute(params, k, rows, state, keep_linear=last)
                     R = rows.numel()
-                    z_hi[:, rows] = torch.minimum(z_hi[:, rows], best[:, :R])
-                    z_lo[:, rows] = torch.maximum(z_lo[:, rows], -best[:, R:])
+                    new_hi, new_lo = best[:, :R], -best[:, R:]
+                    if self.concretize_every_layer:
+                        new_hi = torch.minimum(z_hi[:, rows], new_hi)
+                        new_lo = torch.maximum(z_lo[:, rows], new_lo)
+                    if not (last or not p.relu or self.refine_stable):
+                        # only where unstable in this box, so a box's bounds do not depend on
+                        # which other boxes share its batch
+                        keep = unstable[:, rows]
+                        new_hi = torch.where(keep, new_hi, z_hi[:, rows])
+                        new_lo = torch.where(keep, new_lo, z_lo[:, rows])
+                    z_hi[:, rows] = new_hi
+                    z_lo[:, rows] = new_lo
                     if lin is not None:
                         lam, a = lin
                         linear = LinearBounds(-lam[:, R:], -a[:, R:], lam[:, :R], a[:, :R])
@@ -196,9 +223,12 @@ class DeepPoly(Domain):
                 g_lo, g_hi = given[k]
                 z_lo, z_hi = torch.maximum(z_lo, g_lo.to(self.dtype)), torch.minimum(z_hi, g_hi.to(self.dtype))
             layer_bounds.append((z_lo, z_hi))
+            if k == 0:
+                ibp = (z_lo, z_hi)
             if p.relu:
                 state["relax"].append(self._relaxation(z_lo, z_hi))
                 x_lo, x_hi = interval_relu(z_lo, z_hi)
+                ibp = interval_relu(*ibp)
             else:
                 state["relax"].append(None)
                 x_lo, x_hi = z_lo, z_hi

@@ -1,0 +1,19 @@
+"""Test-wide settings. Hypothesis profiles: "ci" (default) and "long" for soak runs:
+HYPOTHESIS_PROFILE=long python3 -m pytest tests/reach -k sound"""
+
+import os
+
+from hypothesis import HealthCheck, settings
+
+settings.register_profile(
+    "ci", deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large], print_blob=True
+)
+settings.register_profile(
+    "long", deadline=None, suppress_health_check=list(HealthCheck), max_examples=20_000, print_blob=True
+)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+
+def examples(n: int) -> int:
+    """Example count for a property test: n in CI, 10x under the long profile."""
+    return n * 10 if os.environ.get("HYPOTHESIS_PROFILE") == "long" else n
