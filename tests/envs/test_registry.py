@@ -13,8 +13,10 @@ from envs import maze
 matplotlib.use("Agg")
 
 
-# Unbounded observation boxes are deliberate (velocities); check_env only recommends bounds.
+# Unbounded observation boxes (velocities) and the ant's +-30 controls (the reference's) are
+# deliberate; check_env only recommends otherwise.
 @pytest.mark.filterwarnings("ignore:.*Box observation space m.* value is .*infinity")
+@pytest.mark.filterwarnings("ignore:.*symmetric and normalized space")
 @pytest.mark.parametrize("env_id", envs.ENV_IDS)
 def test_gymnasium_check_env_passes(env_id):
     env = gym.make(env_id)
