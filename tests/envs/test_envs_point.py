@@ -9,7 +9,7 @@ import envs
 from envs import maze
 from envs.point import HALF, PointCore, PointMazeEnv, PointVecEnv
 
-from scripts import WAYPOINTS, run_waypoints
+from envs_scripts import WAYPOINTS, run_waypoints
 
 
 def _overlaps(x, y, boxes):
