@@ -128,7 +128,12 @@ def _pair_json(r: defs.PairResult, i: int, j: int) -> dict:
 
 
 def cmd_pair(args) -> int:
-    run = load_run(args.run)
+    run = load_run(args.run, need_goals=False)
+    # Definition 1 is about the abstract states of a partition: overlapping boxes are bad input
+    # here (`verify audit` reports them as condition (1) instead)
+    rep = defs.partition_check(run.partition.boxes, run.partition.low, run.partition.high)
+    if rep.overlaps:
+        raise InputError(f"{run.path / 'partition.json'}: not a partition: {rep.describe()}")
     r = _pair_result(run, args.from_, args.to, args)
     if args.json:
         print(json.dumps({"domain": args.domain, **_pair_json(r, args.from_, args.to)}, indent=2))
@@ -174,7 +179,7 @@ def cmd_audit(args) -> int:
                 except defs.Unavailable as err:
                     pairs_done[(i, j)] = defs.PairResult("unknown", note=str(err))
             r = pairs_done[(i, j)]
-            add(3, f"ep {e} {i} -> {j}", r.verdict, _pair_detail(r), episode=e, **_pair_json(r, i, j))
+            add(3, f"ep {e} {i} -> {j}", r.verdict, _pair_detail(r), episode=e, pair=_pair_json(r, i, j))
         if ep.goals:
             if ep.task_goal is None:
                 add(4, f"ep {e} reward", "unknown", "no task_goal saved for this episode", episode=e)

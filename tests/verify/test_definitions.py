@@ -1,0 +1,64 @@
+"""verify.definitions: the exact partition check, distinct goals and the exact reward epsilon."""
+
+import math
+
+import torch
+
+from reach import Box
+from verify.definitions import distinct_goals, forward_input_box, partition_check, reward_epsilon
+
+LOW, HIGH = torch.tensor([0.0, 0.0]), torch.tensor([2.0, 2.0])
+
+
+def boxes(*bs):
+    return Box([b[0] for b in bs], [b[1] for b in bs])
+
+
+def test_a_grid_partition_holds_and_shared_faces_are_not_overlaps():
+    p = partition_check(boxes(([0, 0], [1, 2]), ([1, 0], [2, 1]), ([1, 1], [2, 2])), LOW, HIGH)
+    assert p.holds and not p.overlaps and p.gap is None
+
+
+def test_overlap_is_named_with_its_region():
+    p = partition_check(boxes(([0, 0], [1.5, 2]), ([1, 0], [2, 2])), LOW, HIGH)
+    assert not p.holds and [(i, j) for i, j, _ in p.overlaps] == [(0, 1)]
+    region = p.overlaps[0][2]
+    assert region.lower.tolist() == [1.0, 0.0] and region.upper.tolist() == [1.5, 2.0]
+    assert "boxes 0 and 1 overlap" in p.describe()
+
+
+def test_gap_is_found_exactly_even_when_volumes_would_round():
+    # three boxes leave a hole of width 2^-40 in x: volume arithmetic could miss it, the sweep does not
+    h = 2.0 ** -40
+    p = partition_check(boxes(([0, 0], [1, 2]), ([1 + h, 0], [2, 1]), ([1, 1], [2, 2])), LOW, HIGH)
+    assert not p.holds and p.gap is not None
+    assert p.gap.lower.tolist() == [1.0, 0.0] and p.gap.upper.tolist() == [1 + h, 1.0]
+    assert "no box covers" in p.describe()
+
+
+def test_box_outside_psi_space_is_reported():
+    p = partition_check(boxes(([0, 0], [1, 2]), ([1, 0], [2.5, 2])), LOW, HIGH)
+    assert not p.holds and p.outside == [(1, 0)]
+
+
+def test_repeated_goal_partitions_violate_condition_2():
+    assert distinct_goals([0, 1, 2]) == []
+    assert distinct_goals([0, 1, 0, 2, 1, 0]) == [(0, 2, 0), (1, 4, 1)]
+
+
+def test_forward_input_box_fixes_the_target_corners():
+    b = forward_input_box(Box([0.0, 0.0], [1.0, 1.0]), Box([2.0, 3.0], [4.0, 5.0]))
+    assert b.lower.tolist() == [0, 0, 2, 3, 4, 5] and b.upper.tolist() == [1, 1, 2, 3, 4, 5]
+
+
+def test_reward_epsilon_is_exact_on_a_box():
+    box = Box([0.0, 0.0], [1.0, 1.0])
+    rb = reward_epsilon(box, [3.0, 0.5], g_m=[0.5, 0.5])
+    far = math.hypot(3.0, 0.5)
+    assert math.isclose(rb.r_range[0], -far) and math.isclose(rb.r_range[1], -2.0)
+    assert math.isclose(rb.epsilon, far - 2.5, rel_tol=1e-12) and rb.epsilon >= far - 2.5
+    # attained: the farthest corner (0, 0) or (0, 1) is at reward -far, g_m at -2.5
+    pts = box.sample(2000, torch.Generator().manual_seed(0))
+    r = -torch.linalg.vector_norm(torch.tensor([3.0, 0.5]) - pts, dim=-1)
+    assert float((r + 2.5).abs().max()) <= rb.epsilon
+    assert reward_epsilon(box, [0.5, 0.5]).epsilon == math.hypot(0.5, 0.5)  # goal inside: r_max = 0
