@@ -374,6 +374,39 @@ def _write_result(path: str, text: str) -> None:
         raise InputError(f"{path}: cannot write the result file ({e.strerror})") from None
 
 
+# ---------------------------------------------------------------------------------------- soundness
+def cmd_soundness(args) -> int:
+    from . import soundness
+
+    if args.replay:
+        try:
+            results = soundness.replay(soundness.load_cases(args.replay), args.replay)
+        except ValueError as e:
+            raise InputError(str(e)) from None
+        rows = [[f"case {k}", c["domain"], "violated" if not rep.ok else "not reproduced",
+                 str(rep)] for k, (c, rep) in enumerate(results)]
+        print(_table(rows) if rows else f"{args.replay}: no cases")
+        return EXIT_VIOLATED if any(not rep.ok for _, rep in results) else EXIT_HOLDS
+    model = _load_network(args.model) if args.model else None
+    domains = args.domain or sorted(reach.DOMAINS)
+    stats, cases = soundness.campaign(domains, args.examples, args.seed, model)
+    if cases:
+        try:
+            soundness.save_cases(args.save, cases)
+        except OSError as e:
+            raise InputError(f"{args.save}: cannot write the cases ({e.strerror})") from None
+    if args.json:
+        print(json.dumps({"stats": stats, "saved": args.save if cases else None}, indent=2))
+    else:
+        rows = [["domain", "examples", "points", "violations", "worst"]]
+        rows += [[d, str(s["examples"]), str(s["points"]), str(s["violations"]), f"{s['worst']:.3g}"]
+                 for d, s in stats.items()]
+        print(_table(rows))
+        if cases:
+            print(f"{len(cases)} violating cases saved to {args.save} (replay: verify soundness --replay {args.save})")
+    return EXIT_VIOLATED if cases else EXIT_HOLDS
+
+
 # ---------------------------------------------------------------------------------------- main
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="verify", description="Audit STAR runs and decide network properties (docs/verify.md).",
@@ -421,6 +454,16 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--verbose", action="store_true", help="print statistics to stderr")
     common(q)
     q.set_defaults(fn=cmd_vnnlib)
+
+    q = sub.add_parser("soundness", help="property-based search for unsound bounds (reach.testing)")
+    q.add_argument("--domain", type=_domain, action="append", help="repeat for several (default: all)")
+    q.add_argument("--model", help="draw boxes for this model (reach file or .onnx) instead of random networks")
+    q.add_argument("--examples", type=int, default=100, help="cases drawn (default 100)")
+    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--save", default="soundness-cases.json", help="where violating cases go")
+    q.add_argument("--replay", help="re-check the cases saved in this file instead of drawing new ones")
+    q.add_argument("--json", action="store_true")
+    q.set_defaults(fn=cmd_soundness)
     return p
 
 
