@@ -101,18 +101,18 @@ def _pair_result(run, i: int, j: int, args) -> defs.PairResult:
     )
 
 
-def _pair_detail(r: defs.PairResult) -> str:
+def _pair_detail(r: defs.PairResult, i: int, j: int) -> str:
     if r.verdict == "holds":
-        return "F_k(psi, G_j) in G_j for every psi in G_i (proved)"
+        return f"F_k(psi, G_{j}) in G_{j} for every psi in G_{i} (proved)"
     if r.verdict == "violated":
-        return f"psi = {_fmt(r.state)} in G_i predicts {_fmt(r.successor)} outside G_j"
+        return f"psi = {_fmt(r.state)} in G_{i} predicts {_fmt(r.successor)} outside G_{j}"
     return r.note or "neither proved nor refuted within the limits"
 
 
-def _ratio_detail(r: defs.PairResult, tau1: float, tau2: float) -> str:
+def _ratio_detail(r: defs.PairResult, i: int, j: int, tau1: float, tau2: float) -> str:
     vol = ", ".join(f"{k} {100 * v:.1f}%" for k, v in sorted(r.volumes.items()))
-    return (f"V(F(G_i) ∩ G_j) / V(F(G_i)) = {r.ratio:.4f} (tau1 {tau1}, tau2 {tau2}); "
-            f"share of V(G_i) by leaf verdict: {vol or 'none'}")
+    return (f"V(F(G_{i}) ∩ G_{j}) / V(F(G_{i})) = {r.ratio:.4f} (tau1 {tau1}, tau2 {tau2}); "
+            f"share of V(G_{i}) by leaf verdict: {vol or 'none'}")
 
 
 def _pair_json(r: defs.PairResult, i: int, j: int) -> dict:
@@ -140,8 +140,8 @@ def cmd_pair(args) -> int:
     else:
         head = f"G_{args.from_} -> G_{args.to}"
         print(_table([
-            ["reachability", head, r.verdict, _pair_detail(r)],
-            ["ratio", head, r.ratio_verdict or "-", _ratio_detail(r, args.tau1, args.tau2)],
+            ["reachability", head, r.verdict, _pair_detail(r, args.from_, args.to)],
+            ["ratio", head, r.ratio_verdict or "-", _ratio_detail(r, args.from_, args.to, args.tau1, args.tau2)],
             ["time", "", f"{r.seconds:.3f} s", f"domain {args.domain}"],
         ]))
     return _EXIT.get(r.verdict, EXIT_UNKNOWN)
@@ -179,7 +179,7 @@ def cmd_audit(args) -> int:
                 except defs.Unavailable as err:
                     pairs_done[(i, j)] = defs.PairResult("unknown", note=str(err))
             r = pairs_done[(i, j)]
-            add(3, f"ep {e} {i} -> {j}", r.verdict, _pair_detail(r), episode=e, pair=_pair_json(r, i, j))
+            add(3, f"ep {e} {i} -> {j}", r.verdict, _pair_detail(r, i, j), episode=e, pair=_pair_json(r, i, j))
         if ep.goals:
             if ep.task_goal is None:
                 add(4, f"ep {e} reward", "unknown", "no task_goal saved for this episode", episode=e)

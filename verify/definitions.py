@@ -208,7 +208,7 @@ def pairwise_reachability(
             fr[v] = fr.get(v, 0.0) + (vol / float(vol_i) if float(vol_i) > 0 else 0.0)
         res.volumes = fr
         kinds = set(rr.verdicts)
-        res.ratio_verdict = kinds.pop() if len(kinds) == 1 else ("split" if {"reach", "no_reach"} & kinds else "unknown")
+        res.ratio_verdict = kinds.pop() if len(kinds) == 1 else ("split" if {"reach", "no_reach"} <= kinds else "unknown")
     res.seconds = time.perf_counter() - t0
     return res
 

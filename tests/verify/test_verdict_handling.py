@@ -130,7 +130,7 @@ def test_pair_and_audit_verdicts(stand_in, run_dir, capsys):
     assert out.splitlines()[0].split()[:4] == ["reachability", "G_0", "->", "G_1"] and " holds " in out
     assert main(["pair", str(run_dir), "--from", "0", "--to", "3"]) == 1
     out = capsys.readouterr().out
-    assert " violated " in out and "outside G_j" in out
+    assert " violated " in out and "outside G_3" in out
     assert main(["audit", str(run_dir)]) == 0
     out = capsys.readouterr().out
     assert out.strip().splitlines()[-1].startswith("summary: 6 checks: 6 hold")
