@@ -139,3 +139,23 @@ def test_corrupt_file_is_an_error_naming_the_file(tmp_path, content):
 def test_missing_file_is_an_error(tmp_path):
     with pytest.raises(OnnxImportError, match="no such file"):
         load_onnx(tmp_path / "nope.onnx")
+
+
+class _Evil:
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        import os as _os
+        return (_os.system, (f"touch {self.marker}",))
+
+
+def test_pickle_renamed_to_onnx_is_refused_and_never_run(tmp_path):
+    import pickle
+
+    marker = tmp_path / "ran"
+    p = tmp_path / "model.onnx"
+    p.write_bytes(pickle.dumps(_Evil(marker)))
+    with pytest.raises(OnnxImportError, match="model.onnx: not a readable ONNX file"):
+        load_onnx(p)
+    assert not marker.exists()
