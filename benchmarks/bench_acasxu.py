@@ -107,6 +107,8 @@ def main() -> int:
     ap.add_argument("--domain", default="deeppoly")
     ap.add_argument("--attack", type=int, default=500, help="random onnxruntime inputs per unsat answer")
     ap.add_argument("--out", help="write per-instance results (JSON)")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="OMP_NUM_THREADS for each verify process (default: torch's own choice)")
     ap.add_argument("--only", help="comma-separated net_prop pairs, e.g. 1_1:1,2_1:2")
     args = ap.parse_args()
     data = acasxu_dir()
@@ -114,6 +116,9 @@ def main() -> int:
     if args.only:
         want = {(f"ACASXU_run2a_{a.split(':')[0]}_batch_2000.onnx", f"prop_{a.split(':')[1]}.vnnlib") for a in args.only.split(",")}
         rows = [r for r in rows if (r[0], r[1]) in want]
+    env = dict(os.environ)
+    if args.threads:
+        env["OMP_NUM_THREADS"] = str(args.threads)
     results = []
     t_all = time.perf_counter()
     for onnx_file, prop_file, timeout in rows:
@@ -124,7 +129,7 @@ def main() -> int:
             try:
                 p = subprocess.run([sys.executable, "-m", "verify", "vnnlib", str(data / onnx_file), str(data / prop_file),
                                     "--timeout", str(t), "--result", str(res), "--domain", args.domain, "--verbose"],
-                                   cwd=ROOT, capture_output=True, text=True, timeout=t + 60)
+                                   cwd=ROOT, capture_output=True, text=True, timeout=t + 60, env=env)
                 text = res.read_text() if res.exists() else "error\n"
                 stderr = p.stderr
             except subprocess.TimeoutExpired:
