@@ -10,11 +10,15 @@ the other packages of this project.
 """
 
 from .box import Box
-from .domains import DOMAINS, DeepPoly, Domain, Interval, Result, Zonotope, bounds, get_domain, register_domain
+from .domains import DOMAINS, LP, DeepPoly, DeepPolyLP, Domain, Interval, Result, Zonotope, bounds, get_domain, register_domain
 from .network import Affine, Network, NetworkFormatError
+from .bab import CheckResult, RatioResult, check, split_by_ratio
+from .exact import ExactBox, exact_bounds
+from .property import LinearProperty
 
 __all__ = [
     "Box", "Network", "Affine", "NetworkFormatError",
     "DOMAINS", "Domain", "Result", "bounds", "get_domain", "register_domain",
-    "Interval", "Zonotope", "DeepPoly",
+    "Interval", "Zonotope", "DeepPoly", "LP", "DeepPolyLP",
+    "LinearProperty", "check", "CheckResult", "split_by_ratio", "RatioResult", "exact_bounds", "ExactBox",
 ]
