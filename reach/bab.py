@@ -186,10 +186,15 @@ class _Falsifier:
             y64 = self.net(xd)
             y32 = self.f32(x32).double()
         ok = self.box.contains(xd) & self.prop.violated_by(y64) & self.prop.violated_by(y32)
-        if not ok.any():
-            return None
-        i = int(torch.nonzero(ok)[0])
-        return xd[i].clone(), y64[i].clone()
+        for i in torch.nonzero(ok).flatten()[:16].tolist():
+            # once more alone: a batch of another size may sum in another order
+            x1 = xd[i].clone()
+            with torch.no_grad():
+                y1 = self.net(x1)
+                y1_32 = self.f32(x1.float()).double()
+            if self.prop.violated_by(y1) and self.prop.violated_by(y1_32):
+                return x1, y1
+        return None
 
     def search(self, lo, hi):
         """Over the leaves (N, n_in): a confirmed (counterexample, output, leaf index) or None.
@@ -370,8 +375,8 @@ def split_by_ratio(network: Network, input_box: Box, target: Box, domain: str = 
     t0 = time.perf_counter()
     input_box = _single_box(input_box, "split_by_ratio: input_box", network.input_dim)
     target = _single_box(target, "split_by_ratio: target", network.output_dim)
-    if not (0 <= tau2 <= 1 and 0 <= tau1 <= 1):
-        raise ValueError(f"split_by_ratio: tau1 and tau2 must be in [0, 1], got {tau1} and {tau2}")
+    if not (math.isfinite(tau1) and math.isfinite(tau2)):  # tau1 > 1 or tau2 < 0 disables a label
+        raise ValueError(f"split_by_ratio: tau1 and tau2 must be finite numbers, got {tau1} and {tau2}")
     if split not in SPLITS:
         raise ValueError(f"split_by_ratio: unknown split heuristic {split!r}; choose one of {', '.join(SPLITS)}")
     dom = get_domain(domain, sound=True, dtype=torch.float64, **domain_options)

@@ -1,0 +1,232 @@
+"""reach.check and reach.split_by_ratio: verdicts, counterexamples, partitions, the ratio test."""
+
+import math
+
+import pytest
+import torch
+
+import reach
+from reach.property import LinearProperty
+
+from tests.reach.test_lp import random_box, random_net
+
+
+def sampled_range(net, box, n=20000, seed=0):
+    y = net(box.sample(n, generator=torch.Generator().manual_seed(seed)))
+    return y.min(0).values, y.max(0).values
+
+
+def assert_partition(leaves: reach.Box, box: reach.Box, seed=0):
+    """Leaves tile the box: inside it, volumes add up, and almost every point is in exactly one."""
+    assert box.contains(leaves).all()
+    dims = box.width > 0
+    vol = torch.prod(leaves.width[:, dims], dim=1).sum()
+    assert math.isclose(float(vol), float(torch.prod(box.width[dims])), rel_tol=1e-9)
+    x = box.sample(2000, generator=torch.Generator().manual_seed(seed))
+    inside = (x.unsqueeze(1) >= leaves.lower) & (x.unsqueeze(1) <= leaves.upper)
+    count = inside.all(dim=-1).sum(dim=1)
+    assert (count == 1).all()  # a point on a shared face has probability zero
+
+
+def assert_valid_counterexample(net, box, prop, res):
+    x = res.counterexample
+    assert x.dtype == torch.float64 and x.shape == (net.input_dim,)
+    assert box.contains(x)
+    assert torch.equal(x.float().double(), x)  # the same point in float32
+    assert prop.violated_by(net(x)) and prop.violated_by(net.to_torch(torch.float32)(x.float()).double())
+    assert torch.allclose(res.output, net(x), rtol=0, atol=0)
+
+
+NETS = [([2, 8, 8, 2], 1), ([3, 10, 10, 2], 2), ([5, 16, 16, 3], 3)]
+
+
+@pytest.mark.parametrize("widths,seed", NETS)
+@pytest.mark.parametrize("split", ["smear", "longest", "sb"])
+def test_holds_when_the_target_contains_the_lp_range(widths, seed, split):
+    net, box = random_net(widths, seed), random_box(widths[0], seed)
+    lp = reach.bounds(net, box, "lp")
+    target = reach.Box(lp.lower - 0.05 * lp.width, lp.upper + 0.05 * lp.width)
+    res = reach.check(net, box, target, split=split, max_leaves=2048)
+    assert res.verdict == "holds", res.stats
+    assert res.leaf_verdicts == ["holds"] * len(res.leaf_verdicts) and len(res.leaf_verdicts) == len(res.leaves)
+    assert_partition(res.leaves, box)
+
+
+@pytest.mark.parametrize("widths,seed", NETS)
+def test_violated_comes_with_a_valid_counterexample(widths, seed):
+    net, box = random_net(widths, seed), random_box(widths[0], seed)
+    lo, hi = sampled_range(net, box)
+    target = reach.Box(lo + 0.1 * (hi - lo), hi)  # the sampled minimum is outside: violated
+    res = reach.check(net, box, target)
+    assert res.verdict == "violated"
+    assert_valid_counterexample(net, box, LinearProperty.outside_box(target), res)
+    assert res.leaf_verdicts.count("violated") == 1
+    assert res.leaves[res.leaf_verdicts.index("violated")].contains(res.counterexample)
+    assert_partition(res.leaves, box)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_holds_is_never_returned_when_sampling_finds_a_violation(seed):
+    widths = [[1, 4, 1], [2, 3, 3, 1], [2, 8, 2]][seed % 3]
+    net, box = random_net(widths, seed, bias=1.0), random_box(widths[0], seed, radius=2.0)
+    lo, hi = sampled_range(net, box, seed=seed)
+    g = torch.Generator().manual_seed(seed)
+    target = reach.Box(lo + (hi - lo) * torch.rand(lo.shape, generator=g) * 0.02, hi + 0.01)
+    sampled_violation = bool((~target.contains(net(box.sample(20000, generator=g)))).any())
+    res = reach.check(net, box, target, max_leaves=256)
+    if sampled_violation:
+        assert res.verdict != "holds"
+    if res.verdict == "violated":
+        assert_valid_counterexample(net, box, LinearProperty.outside_box(target), res)
+    assert_partition(res.leaves, box)
+
+
+def test_unknown_when_the_leaf_budget_is_spent():
+    net, box = random_net([3, 10, 10, 2], 2), random_box(3, 2)
+    lp = reach.bounds(net, box, "lp")
+    target = reach.Box(lp.lower - 1e-3 * lp.width, lp.upper + 1e-3 * lp.width)  # holds, but hard
+    res = reach.check(net, box, target, max_leaves=4)
+    assert res.verdict == "unknown" and len(res.leaves) <= 4
+    assert "unknown" in res.leaf_verdicts and res.stats["stopped"] == "max_leaves"
+    assert_partition(res.leaves, box)
+
+
+def test_timeout_gives_unknown():
+    net, box = random_net([3, 10, 10, 2], 2), random_box(3, 2)
+    lp = reach.bounds(net, box, "lp")
+    res = reach.check(net, box, reach.Box(lp.lower, lp.upper + 1e-9), timeout=0.0)
+    assert res.verdict == "unknown" and res.stats["stopped"] == "timeout"
+    assert_partition(res.leaves, box)
+
+
+def test_an_exception_in_the_domain_is_an_error_not_a_verdict():
+    def broken(network, box, *, sound, dtype):
+        raise RuntimeError("domain exploded")
+
+    reach.register_domain("test-broken", broken, overwrite=True)
+    net, box = random_net([2, 4, 1], 0), random_box(2, 0)
+    with pytest.raises(RuntimeError, match="domain exploded"):
+        reach.check(net, box, reach.Box([-1e9], [1e9]), domain="test-broken")
+
+
+def test_any_registered_domain_works():
+    def ibp(network, box, *, sound, dtype):
+        return reach.bounds(network, box, "interval", sound=sound, dtype=dtype)
+
+    reach.register_domain("test-ibp", ibp, overwrite=True)
+    net, box = random_net([2, 6, 1], 4), random_box(2, 4)
+    lp = reach.bounds(net, box, "lp")
+    res = reach.check(net, box, reach.Box(lp.lower - 0.1, lp.upper + 0.1), domain="test-ibp", split="smear")
+    assert res.verdict == "holds"
+    r = reach.split_by_ratio(net, box, reach.Box(lp.lower, lp.center), domain="test-ibp")
+    assert_partition(r.leaves, box)
+
+
+def test_linear_property_rows_are_bounded_directly():
+    """y0 - y1 <= 0 unsafe; the identity network y = (x0 + 1, x0): y0 - y1 = 1 > 0, never unsafe,
+    though the output box [x0 + 1] x [x0] alone overlaps it."""
+    net = reach.Network.from_layers([([[1.0, 0.0], [1.0, 0.0]], [1.0, 0.0])])
+    prop = LinearProperty([(torch.tensor([[1.0, -1.0]]), torch.tensor([0.0]))])
+    res = reach.check(net, reach.Box([-1.0, 0.0], [1.0, 1.0]), prop, max_leaves=1)
+    assert res.verdict == "holds" and len(res.leaves) == 1
+
+
+def test_split_dims_restricts_splitting_and_zero_width_dims_are_kept():
+    net, box = random_net([4, 8, 2], 5), random_box(4, 5)
+    box = reach.Box(box.lower, torch.cat([box.upper[:2], box.lower[2:]]))  # dims 2, 3 zero-width
+    lo, hi = sampled_range(net, box)
+    target = reach.Box(lo - 1e-3, hi + 1e-3)
+    res = reach.check(net, box, target, split_dims=[0], max_leaves=64)
+    assert torch.equal(res.leaves.lower[:, 1:], box.lower[1:].expand(len(res.leaves), -1))
+    assert torch.equal(res.leaves.upper[:, 1:], box.upper[1:].expand(len(res.leaves), -1))
+    with pytest.raises(ValueError, match="split_dims"):
+        reach.check(net, box, target, split_dims=[7])
+
+
+def test_check_is_deterministic_given_the_seed():
+    net, box = random_net([3, 10, 10, 2], 2), random_box(3, 2)
+    lo, hi = sampled_range(net, box)
+    target = reach.Box(lo + 0.01 * (hi - lo), hi)
+    a, b = reach.check(net, box, target, seed=3), reach.check(net, box, target, seed=3)
+    assert a.verdict == b.verdict and torch.equal(a.leaves.lower, b.leaves.lower)
+    if a.counterexample is not None:
+        assert torch.equal(a.counterexample, b.counterexample)
+
+
+def test_bad_arguments_have_clear_errors():
+    net, box = random_net([2, 4, 1], 0), random_box(2, 0)
+    with pytest.raises(ValueError, match="unknown split heuristic 'middle'"):
+        reach.check(net, box, reach.Box([0.0], [1.0]), split="middle")
+    with pytest.raises(ValueError, match="unknown domain"):
+        reach.check(net, box, reach.Box([0.0], [1.0]), domain="nope")
+    with pytest.raises(ValueError, match="dimension"):
+        reach.check(net, box, reach.Box([0.0, 0.0], [1.0, 1.0]))
+    with pytest.raises(ValueError, match="at least one polytope"):
+        LinearProperty([])
+    with pytest.raises(ValueError, match=r"b has shape \(2,\)"):
+        LinearProperty([(torch.ones(1, 2), torch.ones(2))])
+    with pytest.raises(ValueError, match="columns"):
+        LinearProperty([(torch.ones(1, 2), torch.ones(1)), (torch.ones(1, 3), torch.ones(1))])
+
+
+def test_outside_box_boundary_is_not_a_violation():
+    p = LinearProperty.outside_box(reach.Box([0.0, 0.0], [1.0, 2.0]))
+    y = torch.tensor([[0.5, 1.0], [1.0, 2.0], [0.0, 0.0], [1.1, 0.0], [0.5, -0.1]])
+    assert p.violated_by(y).tolist() == [False, False, False, True, True]
+
+
+# ------------------------------------------------------------------ the ratio test
+IDENTITY = reach.Network.from_layers([([[1.0]], [0.0])])
+
+
+def leaves_as_list(r):
+    return [(round(float(lo), 6), round(float(hi), 6), v) for lo, hi, v in zip(r.leaves.lower[:, 0], r.leaves.upper[:, 0], r.verdicts)]
+
+
+def test_ratio_test_hand_worked_half_target():
+    r = reach.split_by_ratio(IDENTITY, reach.Box([0.0], [1.0]), reach.Box([0.0], [0.5]))
+    assert sorted(leaves_as_list(r)) == [(0.0, 0.5, "reach"), (0.5, 1.0, "no_reach")]
+
+
+def test_ratio_test_hand_worked_target_at_0_3():
+    """y = x on [0, 1], T = [0, 0.3], tau1 = 0.7, tau2 = 0.01, leaves down to 1/16 of the volume:
+    [0, .5] has 60% of R in T -> split; [.25, .5] 20% -> split; [.25, .375] 40% -> split;
+    [.25, .3125] 80% -> reach; the rest misses T."""
+    r = reach.split_by_ratio(IDENTITY, reach.Box([0.0], [1.0]), reach.Box([0.0], [0.3]), min_volume_ratio=0.05)
+    assert sorted(leaves_as_list(r)) == [
+        (0.0, 0.25, "reach"), (0.25, 0.3125, "reach"), (0.3125, 0.375, "no_reach"),
+        (0.375, 0.5, "no_reach"), (0.5, 1.0, "no_reach"),
+    ]
+    assert_partition(r.leaves, reach.Box([0.0], [1.0]))
+    assert r.output_bounds.contains(r.leaves).all()  # y = x: each output bound holds its leaf
+
+
+def test_ratio_test_stops_at_the_minimum_volume_and_the_depth():
+    box, target = reach.Box([0.0], [1.0]), reach.Box([0.0], [0.3])
+    r = reach.split_by_ratio(IDENTITY, box, target, tau1=1.01, tau2=-1.0, min_volume_ratio=0.1)
+    assert r.verdicts == ["unknown"] * 8 and torch.allclose(r.leaves.width, torch.tensor(0.125, dtype=torch.float64))
+    r = reach.split_by_ratio(IDENTITY, box, target, tau1=1.01, tau2=-1.0, min_volume_ratio=0.0, max_depth=2)
+    assert len(r.verdicts) == 4
+
+
+def test_smear_splits_the_dimension_the_output_depends_on():
+    """y = 2 x0 on [0, 1] x [0, 4], T = [0, 1]: one split of x0 decides; the longest edge is x1."""
+    net = reach.Network.from_layers([([[2.0, 0.0]], [0.0])])
+    box, target = reach.Box([0.0, 0.0], [1.0, 4.0]), reach.Box([0.0], [1.0])
+    smear = reach.split_by_ratio(net, box, target, split="smear")
+    assert len(smear.verdicts) == 2 and sorted(smear.verdicts) == ["no_reach", "reach"]
+    longest = reach.split_by_ratio(net, box, target, split="longest")
+    assert len(longest.verdicts) > 2
+    sb = reach.split_by_ratio(net, box, target, split="sb")
+    assert len(sb.verdicts) == 2
+
+
+def test_ratio_volumes_are_over_split_dims_only():
+    """STAR's forward-model input: psi(s) (split) and a zero-width goal corner (not split)."""
+    net = reach.Network.from_layers([([[1.0, 1.0, 1.0]], [0.0])])
+    box = reach.Box([0.0, 0.0, 0.5], [1.0, 1.0, 0.5])
+    r = reach.split_by_ratio(net, box, reach.Box([0.5], [1.0]), split_dims=[0, 1], min_volume_ratio=0.2)
+    assert len(r.verdicts) > 1
+    assert (r.leaves.lower[:, 2] == 0.5).all() and (r.leaves.upper[:, 2] == 0.5).all()
+    assert (torch.prod(r.leaves.width[:, :2], dim=1) >= 0.2 - 1e-12).all()
+    assert_partition(r.leaves, box)
