@@ -111,10 +111,12 @@ def candidate_points(
     return out
 
 
-def violation(bounds_lo: torch.Tensor, bounds_hi: torch.Tensor, y: torch.Tensor, tolerance: float = 0.0) -> torch.Tensor:
+def violation(
+    bounds_lo: torch.Tensor, bounds_hi: torch.Tensor, y: torch.Tensor, tolerance: float = 0.0, atol: float = 0.0
+) -> torch.Tensor:
     """Per point (N,) the largest amount by which y (N, m) leaves [lo, hi], beyond a relative
-    `tolerance` (|y| scaled); 0 inside."""
-    slack = tolerance * (1 + y.abs())
+    `tolerance` (|y| scaled) and an absolute `atol`; 0 inside."""
+    slack = tolerance * (1 + y.abs()) + atol
     v = torch.maximum(bounds_lo - slack - y, y - bounds_hi - slack).clamp(min=0)
     return v.amax(dim=-1)
 
@@ -127,11 +129,13 @@ def check_sound(
     sound: bool = True,
     dtype: torch.dtype = torch.float64,
     tolerance: float = 0.0,
+    atol: float = 0.0,
     samples: int = 256,
     pgd_starts: int = 4,
     pgd_steps: int = 20,
     seed: int = 0,
     points: dict[str, torch.Tensor] | None = None,
+    eval_dtypes: Sequence[torch.dtype] = (torch.float64, torch.float32),
     **options,
 ):
     """Search for an output of `network` on the single box `box` (shape (n,)) outside the bounds
@@ -140,11 +144,16 @@ def check_sound(
 
     Every candidate input is evaluated in float64 and in float32 (inputs cast to float32 stay in
     the box only if representable; they are rounded inward first). `tolerance` (relative) is for
-    checks of `sound=False` bounds, which hold in exact arithmetic only."""
+    checks of `sound=False` bounds, which hold in exact arithmetic only (check those against the
+    float64 evaluation, `eval_dtypes=(torch.float64,)`, with an `atol` scaled to the magnitudes
+    inside the network: their rounding error is relative to those, not to the output)."""
     if isinstance(domain, (list, tuple)):
         pts = points or candidate_points(network, box, samples, pgd_starts, pgd_steps, seed=seed)
         return [
-            check_sound(network, box, d, sound=sound, dtype=dtype, tolerance=tolerance, points=pts, **options)
+            check_sound(
+                network, box, d, sound=sound, dtype=dtype, tolerance=tolerance, atol=atol, points=pts,
+                eval_dtypes=eval_dtypes, **options
+            )
             for d in domain
         ]
     if callable(domain):
@@ -162,10 +171,10 @@ def check_sound(
     for how, x in pts.items():
         x32 = _inward_float32(x, b32_lo, b32_hi)
         for ev, xe in ((torch.float64, x), (torch.float32, x32)):
-            if xe is None:
+            if xe is None or ev not in eval_dtypes:
                 continue
             y = network(xe).double()
-            v = violation(lo64, hi64, y, tolerance)
+            v = violation(lo64, hi64, y, tolerance, atol)
             worst = int(torch.argmax(v))
             if float(v[worst]) > report.violation:
                 yy = y[worst]

@@ -1,0 +1,75 @@
+"""Soundness of every domain: no sampled, vertex or gradient-found input, evaluated in float32 or
+float64, has an output outside the bounds. Property tests over random networks and boxes (the
+strategies of reach.testing), plus realistic networks."""
+
+import pytest
+import torch
+from hypothesis import given, settings
+
+from conftest import examples
+from reach import Box, bounds, get_domain
+from reach.testing import candidate_points, check_sound, network_and_box, random_network
+
+DOMAINS = [("interval", {}), ("zonotope", {}), ("zonotope", {"intersect_interval": True}), ("deeppoly", {})]
+UNSOUND_RTOL = 1e-9  # sound=False holds in exact arithmetic: checked against float64 evaluation,
+# with an absolute slack relative to the largest magnitude inside the network (rounding scale)
+
+
+def _magnitude(net, box):
+    res = get_domain("interval").run(net, box)
+    return max(float(torch.maximum(lo.abs(), hi.abs()).max()) for lo, hi in res.layer_bounds)
+
+
+def _check_all(net, box, samples=48, pgd_starts=2, pgd_steps=8):
+    pts = candidate_points(net, box, samples=samples, pgd_starts=pgd_starts, pgd_steps=pgd_steps, seed=0)
+    atol = UNSOUND_RTOL * _magnitude(net, box)
+    for name, opts in DOMAINS:
+        for dtype in (torch.float64, torch.float32):
+            r = check_sound(net, box, name, sound=True, dtype=dtype, points=pts, **opts)
+            assert r.ok, f"{r} (options {opts}); input {r.input.tolist()} bounds {r.bounds}"
+        r = check_sound(
+            net, box, name, sound=False, tolerance=UNSOUND_RTOL, atol=atol, points=pts, eval_dtypes=(torch.float64,),
+            **opts,
+        )
+        assert r.ok, f"{r} (options {opts}); input {r.input.tolist()}"
+
+
+@settings(max_examples=examples(2000))
+@given(network_and_box(max_depth=4, max_width=64))
+def test_every_domain_is_sound_on_random_networks(case):
+    net, box = case
+    _check_all(net, box)
+
+
+@settings(max_examples=examples(300))
+@given(network_and_box(max_depth=3, max_width=3, max_input_dim=2))
+def test_every_domain_is_sound_on_tiny_networks_with_wide_boxes(case):
+    """Tiny networks are where unsound relaxations show (VERIFICATION.md)."""
+    net, box = case
+    _check_all(net, box, samples=128, pgd_starts=4, pgd_steps=12)
+
+
+@pytest.mark.parametrize(
+    "widths", [[15, 32, 32, 5], [5, 50, 50, 50, 50, 50, 50, 5], [30, 64, 64, 30]], ids=["star-fwd", "acas-size", "wide"]
+)
+@pytest.mark.parametrize("half_width", [1e-3, 0.05, 0.5])
+def test_realistic_networks_float32_and_float64(widths, half_width):
+    net = random_network(widths, seed=7)
+    g = torch.Generator().manual_seed(1)
+    centers = torch.randn(3, widths[0], generator=g, dtype=torch.float64)
+    for c in centers:
+        box = Box(c - half_width, c + half_width)
+        _check_all(net, box, samples=512, pgd_starts=4, pgd_steps=20)
+
+
+def test_float32_module_outputs_inside_sound_bounds():
+    """The float32 torch module itself (not reach's evaluation) stays inside: 100k samples."""
+    net = random_network([15, 32, 32, 5], seed=3)
+    m = net.to_torch(torch.float32)
+    box = Box(torch.full((15,), -0.2, dtype=torch.float64), torch.full((15,), 0.3, dtype=torch.float64))
+    x = box.sample(100_000, torch.Generator().manual_seed(0)).float()
+    y = m(x).double()
+    for name, opts in DOMAINS:
+        for dtype in (torch.float64, torch.float32):
+            b = bounds(net, box, name, dtype=dtype, **opts)
+            assert (y >= b.lower).all() and (y <= b.upper).all(), name
