@@ -11,6 +11,8 @@ into when its footprint is wholly over it. One `PointCore` steps N points at onc
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import gymnasium as gym
 from gymnasium.vector import AutoresetMode, VectorEnv
@@ -26,6 +28,7 @@ HALF = 0.5  # half-side of the point's square footprint
 EPS = 1e-6  # gap left at a face after a contact, so the footprint never touches a solid cell
 Z_ABOVE = 0.5  # the point's height above the surface it stands on (Fall's z)
 RESET_NOISE = 0.1
+PI, TWO_PI = math.pi, 2 * math.pi
 
 
 class PointCore:
@@ -48,14 +51,25 @@ class PointCore:
             codes != maze.PIT,
         ])
         self.over_pit = codes == maze.PIT
+        self._grid_max = (codes.shape[1] - 1, codes.shape[0] - 1)  # largest column, row
+        # Precomputed tables of the scalar path (`step_one`): the same grids as nested lists.
+        self._origin = tuple(self.lay.origin.tolist())
+        self._solid_lists = self.solid.tolist()
+        self._over_pit_lists = self.over_pit.tolist()
+        self._cam_x = (maze.CAM_REGION_LOW[0], maze.CAM_REGION_HIGH[0])
+        self._cam_y_high = maze.CAM_REGION_HIGH[1]
+        self._cam_h = maze.CAM_HEADING_RANGE
         if self.has_pit:
             self.pit = maze.pit_box(env_id)
             block = maze.block_box(env_id)
             self.block_x = block[:, 0]  # (2,) the block slides along y only
-            self.block_half = (block[1, 1] - block[0, 1]) / 2
-            self.block_y0 = block.mean(axis=0)[1]
+            self.block_half = float(block[1, 1] - block[0, 1]) / 2
+            self.block_y0 = float(block.mean(axis=0)[1])
             # It sinks once its footprint clears the platform edge at the pit's lower side.
-            self.block_drop_y = self.pit[0, 1] + self.block_half
+            self.block_drop_y = float(self.pit[0, 1]) + self.block_half
+            self._block_x_floats = tuple(self.block_x.tolist())
+            self._block_y_lo = self.block_y0 - maze.BLOCK_SLIDE_Y
+            self._block_y_hi = self.block_y0 + maze.BLOCK_SLIDE_Y
         self.obs_dim = {"maze": 5, "fall": 8, "cam": 7}[self.lay.name]
         self.act_dim = 3 if self.has_gate else 2
         z = np.zeros(self.n)
@@ -107,7 +121,8 @@ class PointCore:
         self.vy = DAMPING * self.vy + ACCEL * a[:, 1]
         level = 2 * self.fallen + self.gate_open  # row of self.solid
         if self.has_gate:
-            self.heading = np.angle(np.exp(1j * (self.heading + TURN_RATE * a[:, 2])))  # wrap to (-pi, pi]
+            h = self.heading + TURN_RATE * a[:, 2]  # one turn is under pi: one wrap to (-pi, pi]
+            self.heading = np.where(h > PI, h - TWO_PI, np.where(h <= -PI, h + TWO_PI, h))
         new_x, hit_x = self._through_grid(self.x, self.y, self.vx, level, axis=0)
         if self.has_pit:
             new_x, hit_block = self._block_as_wall_x(new_x)
@@ -174,14 +189,120 @@ class PointCore:
     def _fall(self):
         """A platform-level point falls when its whole footprint is over the pit (and not on the
         sunk block); it cannot climb back: from below every non-pit cell is a wall."""
-        corners = np.stack([
-            np.stack([self.x + dx * HALF, self.y + dy * HALF], -1) for dx in (-1, 1) for dy in (-1, 1)
-        ])  # (4, N, 2)
-        cells = self.lay.cell_of(corners)
-        over_pit = self.over_pit[cells[..., 0], cells[..., 1]].all(axis=0)
+        c0, c1 = self._cell_index(self.x - HALF, 0), self._cell_index(self.x + HALF, 0)
+        r0, r1 = self._cell_index(self.y - HALF, 1), self._cell_index(self.y + HALF, 1)
+        p = self.over_pit
+        over_pit = p[r0, c0] & p[r0, c1] & p[r1, c0] & p[r1, c1]
         on_bridge = self.dropped & self._block_overlap(self.x, self.y)
         self.fallen |= over_pit & ~on_bridge
 
+    def _cell_index(self, v, axis):
+        """Column (axis 0, from x) or row (axis 1, from y) of the cell holding `v`, clipped to the
+        grid: `Layout.cell_of` one axis at a time."""
+        k = np.floor((v - self.lay.origin[axis]) / maze.SCALING + 0.5).astype(np.intp)
+        return np.minimum(np.maximum(k, 0), self._grid_max[axis])
+
+    # -- the scalar path (a core of one) ----------------------------------------------------
+    # `step` at N = 1 spends its time in numpy's per-call overhead (~1 us a call, ~40 calls a
+    # step; 100+ with the block and pit), not in arithmetic. `step_one` applies the same rules
+    # in Python floats on precomputed nested-list tables, reading and writing the same state
+    # arrays. It mirrors `step` operation for operation (same expressions, same order), so both
+    # give bit-identical trajectories; tests/envs/test_envs_point.py checks that over long
+    # random and scripted rollouts of all three twins (walls, block push, drop, pit, gate).
+    # A change to the rules goes into both methods.
+    def step_one(self, action) -> tuple[np.ndarray, float]:
+        """Step a core of one env in pure Python; returns (obs row, distance to the goal) as
+        `obs()[0]` and `distance(obs())[0]` would after `step`."""
+        a = np.asarray(action, dtype=float).reshape(self.act_dim).tolist()  # as `step`'s reshape
+        S, HS, (ox, oy), solid = maze.SCALING, maze.SCALING / 2, self._origin, self._solid_lists
+        x, y, vx, vy = self.x.item(0), self.y.item(0), self.vx.item(0), self.vy.item(0)
+        vx = DAMPING * vx + ACCEL * min(max(a[0], -1.0), 1.0)
+        vy = DAMPING * vy + ACCEL * min(max(a[1], -1.0), 1.0)
+        fallen = dropped = gate_open = False
+        if self.has_pit:
+            fallen, dropped, block_y = self.fallen.item(0), self.dropped.item(0), self.block_y.item(0)
+            (bx0, bx1), bh = self._block_x_floats, self.block_half
+        if self.has_gate:
+            gate_open = self.gate_open.item(0)
+            h = self.heading.item(0) + TURN_RATE * min(max(a[2], -1.0), 1.0)
+            h = h - TWO_PI if h > PI else (h + TWO_PI if h <= -PI else h)
+        cells = solid[2 * fallen + gate_open]
+        # x: the grid (`_through_grid`, axis 0), then the block as a wall (`_block_as_wall_x`).
+        sign = (vx > 0) - (vx < 0)
+        new = x + vx
+        lead = int((new + sign * HALF - ox) / S + 0.5)
+        lo, hi = int((y - HALF - oy) / S + 0.5), int((y + HALF - oy) / S + 0.5)
+        hit = cells[lo][lead] or cells[hi][lead]
+        if hit:
+            new = ox + S * lead - sign * HS - sign * (HALF + EPS)
+        if self.has_pit:
+            block_is_wall = fallen == dropped
+            if (block_is_wall and new + HALF > bx0 and new - HALF < bx1
+                    and y + HALF > block_y - bh and y - HALF < block_y + bh):
+                new, hit = (bx0 - HALF - EPS if sign > 0 else bx1 + HALF + EPS), True
+        x = new
+        if hit:
+            vx = 0.0
+        # y: the grid (axis 1), then the block pushed or stopping (`_block_y`).
+        sign = (vy > 0) - (vy < 0)
+        new = y + vy
+        lead = int((new + sign * HALF - oy) / S + 0.5)
+        lo, hi = int((x - HALF - ox) / S + 0.5), int((x + HALF - ox) / S + 0.5)
+        hit = cells[lead][lo] or cells[lead][hi]
+        if hit:
+            new = oy + S * lead - sign * HS - sign * (HALF + EPS)
+        if self.has_pit:
+            if (block_is_wall and x + HALF > bx0 and x - HALF < bx1
+                    and new + HALF > block_y - bh and new - HALF < block_y + bh):
+                if not fallen:  # a push, within the slide range
+                    pen = new + HALF - (block_y - bh) if sign > 0 else (block_y + bh) - (new - HALF)
+                    block_y = min(max(block_y + sign * pen, self._block_y_lo), self._block_y_hi)
+                    self.block_y[0] = block_y
+                face = block_y - bh - HALF - EPS if sign > 0 else block_y + bh + HALF + EPS
+                if (new > face) if sign > 0 else (new < face):
+                    new, hit = face, True
+            if not dropped and block_y >= self.block_drop_y - 1e-9:
+                dropped = True
+                self.dropped[0] = True
+        y = new
+        if hit:
+            vy = 0.0
+        # The pit (`_fall`) and the gate.
+        if self.has_pit and not fallen:
+            cx, cy = self._cell_index_one(x, 0), self._cell_index_one(y, 1)
+            over = self._over_pit_lists
+            over_pit = over[cy[0]][cx[0]] and over[cy[0]][cx[1]] and over[cy[1]][cx[0]] and over[cy[1]][cx[1]]
+            on_bridge = (dropped and x + HALF > bx0 and x - HALF < bx1
+                         and y + HALF > block_y - bh and y - HALF < block_y + bh)
+            if over_pit and not on_bridge:
+                fallen = True
+                self.fallen[0] = True
+        if self.has_gate:
+            self.heading[0] = h
+            if not gate_open and (self._cam_x[0] <= x <= self._cam_x[1] and y <= self._cam_y_high
+                                  and self._cam_h[0] <= h <= self._cam_h[1]):
+                gate_open = True
+                self.gate_open[0] = True
+        t = self.t.item(0) + 1
+        self.x[0], self.y[0], self.vx[0], self.vy[0], self.t[0] = x, y, vx, vy, t
+        # The observation and the distance, as `obs` and `distance`.
+        goal = self.goal[0].tolist()
+        dx, dy = goal[0] - x, goal[1] - y
+        name = self.lay.name
+        if name == "maze":
+            return np.array((x, y, vx, vy, t * 0.001)), math.sqrt(dx * dx + dy * dy)
+        if name == "fall":
+            z = (0.0 if fallen else maze.WALL_HEIGHT) + Z_ABOVE
+            dz = goal[2] - z
+            obs = (x, y, z, vx, vy, block_y - self.block_y0, -maze.BLOCK_SINK_Z if dropped else 0.0, t * 0.001)
+            return np.array(obs), math.sqrt(dx * dx + dy * dy + dz * dz)
+        obs = (x, y, math.cos(h), math.sin(h), vx, vy, t * 0.001)
+        return np.array(obs), math.sqrt(dx * dx + dy * dy)
+
+    def _cell_index_one(self, v, axis):
+        """`_cell_index` of one footprint's two edges v -+ HALF, in Python ints."""
+        o, top = self._origin[axis], self._grid_max[axis]
+        return tuple(min(max(math.floor((e - o) / maze.SCALING + 0.5), 0), top) for e in (v - HALF, v + HALF))
 
 def _spaces(core: PointCore):
     obs = gym.spaces.Box(-np.inf, np.inf, shape=(core.obs_dim,), dtype=np.float64)
@@ -201,6 +322,7 @@ class PointMazeEnv(gym.Env):
         self.env_id = env_id
         self.core = PointCore(env_id, 1)
         self.oracle = self.core.oracle
+        self._success_radius = self.oracle.success_radius
         self.goal_mode = check_goal_mode(goal_mode)
         self.render_mode = render_mode
         self.observation_space, self.action_space = _spaces(self.core)
@@ -217,10 +339,9 @@ class PointMazeEnv(gym.Env):
         return obs[0], self._info(obs)
 
     def step(self, action):
-        self.core.step(action)
-        obs = self.core.obs()
-        info = self._info(obs)
-        return obs[0], -info["distance"], False, False, info
+        obs, d = self.core.step_one(action)  # the scalar path: see PointCore.step_one
+        info = {"success": d < self._success_radius, "distance": d, "goal": self.core.goal[0].copy()}
+        return obs, -d, False, False, info
 
     def _info(self, obs):
         d = float(self.core.distance(obs)[0])

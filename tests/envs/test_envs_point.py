@@ -204,3 +204,97 @@ def test_bad_arguments_name_the_value():
         envs.make_point_vec("AntMaze-v0", 4)
     with pytest.raises(ValueError, match="num_envs"):
         PointVecEnv("PointMaze-v0", num_envs=0)
+
+
+STATE = ("x", "y", "vx", "vy", "t", "heading", "gate_open", "fallen", "block_y", "dropped")
+
+
+def _starts(env_id, n, rng):
+    """Start positions for the path-equivalence test: random free cells, plus scripted cases
+    that reach the block, the pit and the gate within a few dozen steps."""
+    centres = _free_cell_centres(env_id)
+    xy = centres[rng.integers(len(centres), size=n)] + rng.uniform(-2.5, 2.5, (n, 2))
+    if env_id == "PointFall-v0":
+        xy[:4] = (8.0, 1.0)  # under the block: pushed up the column, it sinks; then the bridge
+        xy[4:8] = (0.0, 8.0)  # walks off the platform at x = 0 into the pit
+    if env_id == "PointMazeCam-v0":
+        xy[:4] = (18.0, 2.0)  # at the camera spot: turn to the gate's heading, go up through it
+        xy[4:8] = (16.0, 2.0)  # up the same column without turning: stopped by the closed gate
+    return xy
+
+
+def _actions(env_id, core, k, directions, rng):
+    """Mostly persistent full-thrust directions (so that walls are hit and pressed against),
+    scripted for the first 8 envs (see `_starts`) during the first 120 steps."""
+    n = core.n
+    act = np.zeros((n, core.act_dim))
+    act[:, :2] = 1.3 * np.stack([np.cos(directions), np.sin(directions)], -1) + rng.uniform(-0.4, 0.4, (n, 2))
+    if core.has_gate:
+        act[:, 2] = rng.uniform(-1.2, 1.2, n)
+    if k < 120:
+        act[:8, :2] = (0.0, 1.0)
+        if core.has_gate:
+            act[:4, 2] = np.clip((-0.5 - core.heading[:4]) / TURN, -1, 1)
+            act[4:8, 2] = np.clip((1.0 - core.heading[4:8]) / TURN, -1, 1)
+    return act
+
+
+TURN = 0.5
+
+
+@pytest.mark.parametrize("env_id", envs.POINT_IDS)
+def test_scalar_single_env_path_matches_the_batched_core_bit_for_bit(env_id):
+    """`PointCore.step_one` (the single env's pure-Python path) and `PointCore.step` (numpy,
+    batched) implement the same rules twice: over 1,000 steps of 32 envs, with wall contacts,
+    block pushes, the block sinking, falls into the pit and the gate opening, every state
+    variable, observation and distance must be identical (cos/sin of the heading may differ in
+    the last bit between libm and numpy's vectorised trig)."""
+    n, steps = 32, 1000
+    rng = np.random.default_rng(11)
+    batched = PointCore(env_id, n)
+    batched.reset(rng, None, "train")
+    batched.x[:], batched.y[:] = _starts(env_id, n, rng).T
+    singles = [PointCore(env_id, 1) for _ in range(n)]
+    for i, single in enumerate(singles):
+        single.reset(np.random.default_rng(0), None, "train")
+        for name in STATE + ("goal",):
+            getattr(single, name)[0] = getattr(batched, name)[i]
+    directions = rng.uniform(-np.pi, np.pi, n)
+    trig = [2, 3] if env_id == "PointMazeCam-v0" else []
+    exact = [c for c in range(batched.obs_dim) if c not in trig]
+    seen = dict(wall=0, push=0, drop=0, fall=0, gate=0, crossed=0)
+    for k in range(steps):
+        act = _actions(env_id, batched, k, directions, rng)
+        block_before = batched.block_y.copy()
+        batched.step(act)
+        obs = batched.obs()
+        dist = batched.distance(obs)
+        rows = [single.step_one(act[i]) for i, single in enumerate(singles)]
+        for name in STATE:
+            np.testing.assert_array_equal(
+                getattr(batched, name), np.concatenate([getattr(s, name) for s in singles]), err_msg=f"{name} step {k}")
+        obs_one = np.stack([r[0] for r in rows])
+        np.testing.assert_array_equal(obs[:, exact], obs_one[:, exact])
+        np.testing.assert_allclose(obs[:, trig], obs_one[:, trig], rtol=0, atol=1e-15)
+        np.testing.assert_array_equal(dist, [r[1] for r in rows])
+        assert all(type(r[1]) is float and r[0].shape == (batched.obs_dim,) for r in rows[:1])
+        seen["wall"] += int(((np.abs(act[:, :2]).max(1) > 0.5) & (batched.vx == 0) & (batched.vy == 0)).sum()
+                            + ((batched.vx == 0) ^ (batched.vy == 0)).sum())
+        seen["push"] += int((batched.block_y != block_before).sum())
+        seen["drop"], seen["fall"] = int(batched.dropped.sum()), int(batched.fallen.sum())
+        seen["gate"] = int(batched.gate_open.sum())
+        if batched.has_pit:  # on the far platform, never having fallen: crossed on the bridge
+            seen["crossed"] += int(((batched.y > maze.pit_box(env_id)[1, 1]) & ~batched.fallen).sum())
+        if k == 119:  # the scripted cases did what they were scripted for
+            if batched.has_pit:
+                assert batched.dropped[:4].all() and batched.fallen[4:8].all() and not batched.fallen[:4].any()
+            if batched.has_gate:
+                assert batched.gate_open[:4].all() and not batched.gate_open[4:8].any()
+                assert (batched.y[:4] > 12).all() and (batched.y[4:8] < 4).all()
+        directions = np.where(rng.random(n) < 0.05, rng.uniform(-np.pi, np.pi, n), directions)
+    assert seen["wall"] > 1000, seen
+    if env_id == "PointFall-v0":
+        assert seen["push"] > 20 and seen["drop"] >= 4 and seen["fall"] >= 4, seen
+        assert seen["crossed"] > 0, seen
+    if env_id == "PointMazeCam-v0":
+        assert seen["gate"] >= 4, seen
