@@ -220,6 +220,7 @@ def _starts(env_id, n, rng):
     if env_id == "PointMazeCam-v0":
         xy[:4] = (18.0, 2.0)  # at the camera spot: turn to the gate's heading, go up through it
         xy[4:8] = (16.0, 2.0)  # up the same column without turning: stopped by the closed gate
+        xy[8:11] = (16.0, 2.0), (18.0, 2.0), (18.0, 2.0)  # standing still on the condition's edges
     return xy
 
 
@@ -234,6 +235,7 @@ def _actions(env_id, core, k, directions, rng):
     if k < 120:
         act[:8, :2] = (0.0, 1.0)
         if core.has_gate:
+            act[8:11] = 0.0
             act[:4, 2] = np.clip((-0.5 - core.heading[:4]) / TURN, -1, 1)
             act[4:8, 2] = np.clip((1.0 - core.heading[4:8]) / TURN, -1, 1)
     return act
@@ -254,6 +256,8 @@ def test_scalar_single_env_path_matches_the_batched_core_bit_for_bit(env_id):
     batched = PointCore(env_id, n)
     batched.reset(rng, None, "train")
     batched.x[:], batched.y[:] = _starts(env_id, n, rng).T
+    if batched.has_gate:  # exactly at x = 16, heading 0 and heading -1, at rest
+        batched.heading[8:11], batched.vx[8:11], batched.vy[8:11] = (-0.5, 0.0, -1.0), 0.0, 0.0
     singles = [PointCore(env_id, 1) for _ in range(n)]
     for i, single in enumerate(singles):
         single.reset(np.random.default_rng(0), None, "train")
@@ -290,6 +294,7 @@ def test_scalar_single_env_path_matches_the_batched_core_bit_for_bit(env_id):
                 assert batched.dropped[:4].all() and batched.fallen[4:8].all() and not batched.fallen[:4].any()
             if batched.has_gate:
                 assert batched.gate_open[:4].all() and not batched.gate_open[4:8].any()
+                assert batched.gate_open[8:11].all() and (batched.x[8:11] == (16.0, 18.0, 18.0)).all()
                 assert (batched.y[:4] > 12).all() and (batched.y[4:8] < 4).all()
         directions = np.where(rng.random(n) < 0.05, rng.uniform(-np.pi, np.pi, n), directions)
     assert seen["wall"] > 1000, seen
