@@ -36,10 +36,12 @@ def _register():
         if env_id not in registered:
             gymnasium.register(env_id, entry_point="envs.ant:AntMazeEnv",
                                max_episode_steps=MAX_EPISODE_STEPS, kwargs={"env_id": env_id})
+    # The point twins skip gymnasium's PassiveEnvChecker wrapper (a measurable share of a ~10 us
+    # step); tests/envs runs the full `check_env` on them instead.
     for env_id in POINT_IDS:
         if env_id not in registered:
             gymnasium.register(env_id, entry_point="envs.point:PointMazeEnv",
-                               vector_entry_point="envs:_point_vec_entry",
+                               vector_entry_point="envs:_point_vec_entry", disable_env_checker=True,
                                max_episode_steps=MAX_EPISODE_STEPS, kwargs={"env_id": env_id})
 
 

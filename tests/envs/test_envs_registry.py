@@ -21,6 +21,8 @@ matplotlib.use("Agg")
 def test_gymnasium_check_env_passes(env_id):
     env = gym.make(env_id)
     assert env.spec.max_episode_steps == 500
+    # The point twins are registered without the passive checker (speed); this is their check.
+    assert env.spec.disable_env_checker == (env_id in envs.POINT_IDS)
     check_env(env.unwrapped, skip_render_check=True)
 
 
