@@ -24,6 +24,16 @@ TORSO_Z = 0.75
 ANT_NQ, ANT_NV = 15, 14
 RESET_QPOS_NOISE = 0.1  # uniform +-0.1 on qpos
 RESET_QVEL_NOISE = 0.1  # 0.1 * standard normal on qvel
+# Ant Fall's block (mass 0.001, slides y +-8 and z [-4, 0], as the reference). Our additions, so
+# that a push reliably sinks it (docs/envs.md): it starts 0.02 above its platform, so that it
+# rests on the contact (whose equilibrium is the 0.01 margin) instead of being pressed between
+# the contact and its z limit; its y slide has armature 1 (inertia along y like the ant's mass,
+# so that the slide limit can stop it; z keeps armature 0 and falls under its own weight) and a
+# stiff limit (MuJoCo raises time constants below 2 timesteps to 0.04 anyway).
+BLOCK_CLEARANCE = 0.02
+BLOCK_Y_ARMATURE = 1.0
+BLOCK_Y_SOLREFLIMIT = "0.04 1"
+BLOCK_Y_SOLIMPLIMIT = "0.99 0.999 0.001"
 
 # Legs point along the diagonals; each has a hip (about z) and an ankle (about the horizontal axis
 # z x leg, so that a positive angle lowers the foot).
@@ -75,38 +85,48 @@ def ant_maze_xml(env_id: str) -> str:
     for box in lay.cell_boxes(maze.GATE):
         scene.append(_box("gate", box, 0.0, maze.WALL_HEIGHT, 'rgba="0.9 0.75 0.1 1"'))
     block = maze.block_box(env_id)
+    contact = ""
     if block is not None:
         (x0, y0), (x1, y1) = block
-        centre_z = lift + maze.WALL_HEIGHT / 2
-        # Slide joints only (no rotation): free along y within one cell, down by one wall height.
-        # Armature and damping 0: the block must fall under its own (tiny) weight.
+        centre_z = lift + maze.WALL_HEIGHT / 2 + BLOCK_CLEARANCE
+        # Slide joints only (no rotation): along y within one cell, down by one wall height; see
+        # docs/envs.md "Fall" for why each setting is what it is.
         scene.append(f"""
     <body name="block" pos="{(x0 + x1) / 2:g} {(y0 + y1) / 2:g} {centre_z:g}">
       <joint name="block_y" type="slide" axis="0 1 0" range="{-maze.BLOCK_SLIDE_Y:g} {maze.BLOCK_SLIDE_Y:g}"
-             armature="0" damping="0"/>
+             armature="{BLOCK_Y_ARMATURE:g}" damping="0" solreflimit="{BLOCK_Y_SOLREFLIMIT}"
+             solimplimit="{BLOCK_Y_SOLIMPLIMIT}"/>
       <joint name="block_z" type="slide" axis="0 0 1" range="{-maze.BLOCK_SINK_Z:g} 0" armature="0" damping="0"/>
       <geom name="block_geom" type="box" size="{(x1 - x0) / 2:g} {(y1 - y0) / 2:g} {maze.WALL_HEIGHT / 2:g}"
-            mass="0.001" contype="1" conaffinity="1" rgba="0.7 0.15 0.15 1"/>
+            mass="0.001" contype="2" conaffinity="2" rgba="0.7 0.15 0.15 1"/>
     </body>""")
+        # The block touches the ant dynamically (contype/conaffinity bit 2, the ant's geoms have
+        # contype 3) and the platforms only through these frictionless pairs: nothing but its
+        # own 0.001 weight holds it up, so any friction against a platform would jam it.
+        pairs = "".join(  # the platforms and the floor (under the sunk block: it carries the ant)
+            f'<pair geom1="block_geom" geom2="{g}" condim="1" margin="0.01" solref=".02 1" '
+            f'solimp="{solimp}"/>' for g in [*(f"platform_{k}" for k in range(len(platform_cells))), "floor"])
+        contact = f"\n  <contact>{pairs}</contact>"
     low, high = lay.bounds()
+    ant_contype = 3 if block is not None else 1  # bit 2: the ant touches Fall's block
     return f"""<mujoco model="{lay.name}">
   <compiler angle="degree" inertiafromgeom="true" autolimits="true"/>
   <option timestep="0.02" integrator="RK4"/>
   <visual><global offwidth="640" offheight="640"/></visual>
   <default>
     <joint armature="1" damping="1" limited="true"/>
-    <geom conaffinity="0" condim="3" density="5.0" friction="1 0.5 0.5" margin="0.01"
+    <geom conaffinity="0" contype="{ant_contype}" condim="3" density="5.0" friction="1 0.5 0.5" margin="0.01"
           solref=".02 1" solimp="{solimp}" rgba="0.8 0.6 0.4 1"/>
   </default>
   <worldbody>
     <light pos="{(low[0] + high[0]) / 2:g} {(low[1] + high[1]) / 2:g} 40" dir="0 0 -1" directional="true"/>
-    <geom name="floor" type="plane" pos="0 0 0" size="60 60 1" conaffinity="1" rgba="0.3 0.35 0.3 1"/>
+    <geom name="floor" type="plane" pos="0 0 0" size="60 60 1" contype="1" conaffinity="1" rgba="0.3 0.35 0.3 1"/>
     <body name="torso" pos="0 0 {TORSO_Z + lift:g}">
       <freejoint name="root"/>
       <geom name="torso_geom" type="sphere" size="0.25"/>{legs}
     </body>
     {chr(10).join("    " + s for s in scene)}
-  </worldbody>
+  </worldbody>{contact}
   <actuator>
     {"".join(f'<motor joint="{j}_{k}" ctrlrange="-{CTRL_LIMIT:g} {CTRL_LIMIT:g}" gear="1"/>' for k in range(1, 5) for j in ("hip", "ankle"))}
   </actuator>

@@ -61,21 +61,34 @@ def test_an_ant_thrown_at_a_wall_does_not_pass_through(start, vel, axis, face):
     assert not env.warnings()
 
 
-def test_fall_block_pushed_into_the_pit_sinks_and_carries_the_ant():
+@pytest.mark.parametrize("speed", [1.5, 3.0, 6.0, 10.0])
+@pytest.mark.parametrize("legs", ["still", "random"])
+def test_fall_block_pushed_into_the_pit_sinks_and_carries_the_ant(speed, legs):
+    """A scripted pusher drives the torso up column x = 8 at `speed` (units/s; 10 is a slam),
+    slowing to stop at the pit's edge. The block must reach its slide limit without overshooting
+    onto the far platform or bouncing back, sink to the bottom, and then carry the ant at
+    platform level. (Before the block's contacts were made frictionless and its y slide given
+    inertia, 11 of 16 such pushes left it on the platform or jammed half-way.)"""
     env = AntMazeEnv("AntFall-v0")
     env.reset(seed=0)
     _place(env, (8.0, 1.5, 4.75))
-    for _ in range(200):  # a scripted pusher: the torso is driven at 1.5 units/s along +y
-        if env.data.qpos[15] < maze.BLOCK_SLIDE_Y - 0.01 and env.data.qpos[1] < 11.3:
-            env.data.qvel[:2] = (0.0, 1.5)
-        env.step(np.zeros(8))
+    rng = np.random.default_rng(int(speed))
+    act = (lambda: rng.uniform(-30, 30, 8)) if legs == "random" else (lambda: np.zeros(8))
+    dy_max = 0.0
+    for _ in range(100):
+        env.data.qvel[:2] = (0.0, max(0.0, min(speed, 2.0 * (11.3 - env.data.qpos[1]))))
+        env.step(act())
+        dy_max = max(dy_max, env.data.qpos[15])
     block_dy, block_dz = env.data.qpos[15:17]
-    assert block_dy > maze.BLOCK_SLIDE_Y - 0.05 and block_dz < -maze.BLOCK_SINK_Z + 0.1
+    assert dy_max < maze.BLOCK_SLIDE_Y + 0.5  # no flight onto the far platform (was up to +8)
+    assert abs(block_dy - maze.BLOCK_SLIDE_Y) < 0.05  # in the pit's slot, not bounced back
+    assert -maze.BLOCK_SINK_Z - 0.05 < block_dz < -maze.BLOCK_SINK_Z + 0.1  # at the bottom
+    assert env.data.qpos[2] > maze.WALL_HEIGHT  # the pusher stayed on the platform
     _place(env, (8.0, 16.0, 4.75))  # onto the sunk block, in the middle of the pit
-    rng = np.random.default_rng(0)
     for _ in range(100):
         obs = env.step(rng.uniform(-30, 30, 8))[0]
         assert obs[2] > maze.WALL_HEIGHT  # carried at platform level
+    assert env.data.qpos[16] > -maze.BLOCK_SINK_Z - 0.05  # the ant did not push it through the floor
     assert not env.warnings()
 
 
