@@ -54,6 +54,9 @@ def gamma(n: int, dtype: torch.dtype) -> float:
     return nu / (1 - nu)
 
 
+_INF = {dt: (torch.tensor(math.inf, dtype=dt), torch.tensor(-math.inf, dtype=dt)) for dt in (torch.float32, torch.float64)}
+
+
 def _tiny(dtype: torch.dtype) -> float:
     return torch.finfo(dtype).tiny  # smallest normal: bounds underflow, flush-to-zero included
 
@@ -90,12 +93,12 @@ class ErrorModel:
     def up(self, x: torch.Tensor) -> torch.Tensor:
         if not self.sound:
             return x
-        return torch.nextafter(x, torch.tensor(math.inf, dtype=x.dtype))
+        return torch.nextafter(x, _INF[x.dtype][0])
 
     def down(self, x: torch.Tensor) -> torch.Tensor:
         if not self.sound:
             return x
-        return torch.nextafter(x, torch.tensor(-math.inf, dtype=x.dtype))
+        return torch.nextafter(x, _INF[x.dtype][1])
 
     def outward(self, lo: torch.Tensor, hi: torch.Tensor, err: torch.Tensor | float = 0.0):
         """[lo - err, hi + err], each end moved one ulp further out (no-op unless sound)."""

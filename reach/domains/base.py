@@ -62,9 +62,10 @@ class Domain:
             raise ValueError(
                 f"{self.name}: the box has dimension {box.dim} but the network expects {network.input_dim} inputs"
             )
-        b = box.to(self.dtype)
-        lo = b.lower.reshape(-1, b.dim)
-        hi = b.upper.reshape(-1, b.dim)
+        # A plain cast suffices: in sound mode the input widening below (u32 |x| + tiny, then one
+        # ulp) also covers the rounding of this cast, which is at most u |x| in float32 or float64.
+        lo = box.lower.reshape(-1, box.dim).to(self.dtype)
+        hi = box.upper.reshape(-1, box.dim).to(self.dtype)
         lo, hi = self.err.input_bounds(lo, hi)
         return lo, hi, box.batch_shape, box.empty.reshape(-1)
 

@@ -120,11 +120,15 @@ class DeepPoly(Domain):
         """Upper bounds of the stacked rows [z_k[rows]; -z_k[rows]], (B, 2R), best over stages."""
         p = params[k]
         eps_k = state["eps"][k]
-        W = p.W[rows]
-        lam = torch.cat([W, -W], dim=0)  # (2R, n): shared by the batch until the first relaxation
-        b = p.b[rows]
-        e = eps_k[:, rows]
-        a = torch.cat([b, -b]) + torch.cat([e, e], dim=1)  # (B, 2R)
+        if rows is None:  # every neuron
+            W, b, e = p.W, p.b, eps_k
+        elif rows.dim() == 1:  # the same neurons for every box
+            W, b, e = p.W[rows], p.b[rows], eps_k[:, rows]
+        else:  # rows (B, R): a different set of neurons per box
+            W, b, e = p.W[rows], p.b[rows], eps_k.gather(1, rows)  # (B, R, n), (B, R), (B, R)
+        # (2R, n), shared by the batch until the first relaxation, or (B, 2R, n)
+        lam = torch.cat([W, -W], dim=-2)
+        a = torch.cat([b, -b], dim=-1) + torch.cat([e, e], dim=1)  # (B, 2R)
         best = None
         for i in range(k - 1, -1, -1):
             # lam is in terms of x_{i+1} = act(z_i); relax that activation, then substitute z_i
@@ -152,7 +156,8 @@ class DeepPoly(Domain):
                 a_new = a_new + 2 * self.err.u * (a.abs() + s1.abs() + s2.abs())
             a = a_new
             if q.relu:
-                M = torch.addcmul(lam * sl.unsqueeze(1), P, d.unsqueeze(1))  # (B, 2R, n_{i+1})
+                M = lam * sl.unsqueeze(1)  # (B, 2R, n_{i+1})
+                M.addcmul_(P, d.unsqueeze(1))
             else:
                 M = lam
             lam = torch.matmul(M, q.W)  # (B, 2R, n_i)
@@ -169,6 +174,20 @@ class DeepPoly(Domain):
         if self.sound:
             val = self.err.up(val + 2 * self.err.u * (c1.abs() + c2.abs() + a.abs()))
         return val if best is None else torch.minimum(best, val)
+
+    @staticmethod
+    def _rows(unstable: torch.Tensor) -> torch.Tensor:
+        """The neurons to back-substitute for: those unstable in some box, shared by the batch
+        (1-D), or, when boxes have few unstable neurons each but many in all, per box: (B, R)
+        indices with each box's unstable neurons first, padded with distinct stable ones."""
+        union = torch.nonzero(unstable.any(dim=0)).flatten()
+        if unstable.shape[0] == 1:
+            return union
+        r_max = int(unstable.sum(dim=1).max())
+        if 2 * r_max >= union.numel():
+            return union
+        order = torch.argsort((~unstable).to(torch.int8), dim=1, stable=True)
+        return order[:, :r_max]
 
     # ------------------------------------------------------------------ entry point
     def run(self, network: Network, box: Box, given: list[LayerBounds | None] | None = None) -> Result:
@@ -197,25 +216,34 @@ class DeepPoly(Domain):
             last = k == L - 1
             if k > 0:
                 unstable = (z_lo < 0) & (z_hi > 0)
-                if last or not p.relu or self.refine_stable:
-                    rows = torch.arange(p.n_out)
-                else:
-                    rows = torch.nonzero(unstable.any(dim=0)).flatten()
-                if rows.numel():
+                every = last or not p.relu or self.refine_stable
+                rows = None if every else self._rows(unstable)
+                if rows is None or rows.numel():
                     best, lin = self._backsubstitute(params, k, rows, state, keep_linear=last)
-                    R = rows.numel()
+                    R = p.n_out if rows is None else rows.shape[-1]
                     new_hi, new_lo = best[:, :R], -best[:, R:]
+                    if rows is None:
+                        old_hi, old_lo, keep = z_hi, z_lo, None
+                    elif rows.dim() == 1:
+                        old_hi, old_lo, keep = z_hi[:, rows], z_lo[:, rows], unstable[:, rows]
+                    else:
+                        old_hi, old_lo, keep = z_hi.gather(1, rows), z_lo.gather(1, rows), unstable.gather(1, rows)
                     if self.concretize_every_layer:
-                        new_hi = torch.minimum(z_hi[:, rows], new_hi)
-                        new_lo = torch.maximum(z_lo[:, rows], new_lo)
-                    if not (last or not p.relu or self.refine_stable):
+                        new_hi = torch.minimum(old_hi, new_hi)
+                        new_lo = torch.maximum(old_lo, new_lo)
+                    if keep is not None:
                         # only where unstable in this box, so a box's bounds do not depend on
                         # which other boxes share its batch
-                        keep = unstable[:, rows]
-                        new_hi = torch.where(keep, new_hi, z_hi[:, rows])
-                        new_lo = torch.where(keep, new_lo, z_lo[:, rows])
-                    z_hi[:, rows] = new_hi
-                    z_lo[:, rows] = new_lo
+                        new_hi = torch.where(keep, new_hi, old_hi)
+                        new_lo = torch.where(keep, new_lo, old_lo)
+                    if rows is None:
+                        z_hi, z_lo = new_hi, new_lo
+                    elif rows.dim() == 1:
+                        z_hi[:, rows] = new_hi
+                        z_lo[:, rows] = new_lo
+                    else:
+                        z_hi = z_hi.scatter(1, rows, new_hi)
+                        z_lo = z_lo.scatter(1, rows, new_lo)
                     if lin is not None:
                         lam, a = lin
                         linear = LinearBounds(-lam[:, R:], -a[:, R:], lam[:, :R], a[:, :R])

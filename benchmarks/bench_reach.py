@@ -1,0 +1,100 @@
+"""Throughput and tightness of reach's domains, sound mode.
+
+    python3 benchmarks/bench_reach.py [--quick] [--json benchmarks/results/reach.json]
+
+For a 15-32-32-5 network (STAR's forward model size) and a 5-(6x50)-5 network (ACAS Xu size),
+at batch 1 and 4096 (1024 for the ACAS size too), float32 and float64: boxes/s (median of
+repeated calls after a warm-up) and the mean output width. "deeppoly/backsub" is DeepPoly
+without per-layer concretisation (CROWN's bound), the reference for width.
+Prints a table and writes JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from reach import Box, get_domain  # noqa: E402
+from reach.testing import random_network  # noqa: E402
+
+NETWORKS = {"15-32-32-5": [15, 32, 32, 5], "5-(6x50)-5": [5, 50, 50, 50, 50, 50, 50, 5]}
+DOMAINS = [
+    ("interval", {}),
+    ("zonotope", {}),
+    ("deeppoly", {}),
+    ("deeppoly/backsub", {"concretize_every_layer": False}),
+]
+
+
+def boxes(n_in: int, batch: int, half_width: float, seed: int = 0) -> Box:
+    g = torch.Generator().manual_seed(seed)
+    c = torch.randn(batch, n_in, generator=g, dtype=torch.float64)
+    return Box(c - half_width, c + half_width)
+
+
+def time_call(fn, min_time: float, min_reps: int = 5) -> float:
+    fn()  # warm-up (allocations, caches)
+    times = []
+    start = time.perf_counter()
+    while len(times) < min_reps or time.perf_counter() - start < min_time:
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="shorter timing loops")
+    ap.add_argument("--json", default="benchmarks/results/reach.json")
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    min_time = 0.3 if args.quick else 1.5
+    rows = []
+    for net_name, widths in NETWORKS.items():
+        net = random_network(widths, seed=0)
+        batches = [1, 1024, 4096] if widths[0] == 5 else [1, 4096]
+        half = 0.05 if widths[0] == 5 else 0.1
+        for batch in batches:
+            box = boxes(widths[0], batch, half)
+            for dtype in (torch.float32, torch.float64):
+                for name, opts in DOMAINS:
+                    dom = get_domain(name.split("/")[0], sound=True, dtype=dtype, **opts)
+                    t = time_call(lambda: dom.run(net, box), min_time)
+                    out = dom.run(net, box).output
+                    rows.append({
+                        "network": net_name, "domain": name, "batch": batch,
+                        "dtype": str(dtype).removeprefix("torch."),
+                        "seconds_per_call": t, "boxes_per_s": batch / t, "ms_per_call": 1e3 * t,
+                        "mean_width": float((out.upper - out.lower).mean()),
+                    })
+                    r = rows[-1]
+                    print(f"{net_name:>11} {name:>17} {r['dtype']:>7} B={batch:<5} "
+                          f"{r['boxes_per_s']:>12,.0f} boxes/s {r['ms_per_call']:>9.3f} ms  width {r['mean_width']:.4g}",
+                          flush=True)
+    meta = {
+        "machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+        "torch": torch.__version__, "threads": torch.get_num_threads(), "sound": True,
+        "box half-widths": {"15-32-32-5": 0.1, "5-(6x50)-5": 0.05},
+    }
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(args.json).with_suffix(".tmp")
+    tmp.write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
+    os.replace(tmp, args.json)
+    print(f"\nwrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
