@@ -29,6 +29,11 @@ from reach.vnnlib import VnnlibError, read_vnnlib
 from . import definitions as defs
 from .run import RunFormatError, load_run
 
+try:
+    from reach.bab import SPLITS as _SPLITS
+except ImportError:  # reach without branch and bound: vnnlib answers unknown
+    _SPLITS = ("smear",)
+
 EXIT_HOLDS, EXIT_VIOLATED, EXIT_UNKNOWN, EXIT_BAD_INPUT = 0, 1, 2, 3
 _EXIT = {"holds": EXIT_HOLDS, "unsat": EXIT_HOLDS, "violated": EXIT_VIOLATED, "sat": EXIT_VIOLATED}
 
@@ -309,8 +314,16 @@ def _result_text(verdict: str, x=None, y=None) -> str:
     return "sat\n(" + "\n ".join(lines) + ")\n"
 
 
-def decide_vnnlib(model: str, prop: str, timeout: float | None, domain: str) -> tuple[str, object, object, dict]:
-    """(verdict, x, y, info): verdict in sat / unsat / timeout / unknown. Input errors raise."""
+def decide_vnnlib(model: str, prop: str, timeout: float | None, domain: str, max_leaves: int = 1_000_000,
+                  split: str = "smear", attack_share: float = 0.5) -> tuple[str, object, object, dict]:
+    """(verdict, x, y, info): verdict in sat / unsat / timeout / unknown. Input errors raise.
+
+    Per input box, up to two `reach.check` runs: `domain` with `split` for (1 - attack_share)
+    of the box's share of the time, then, if undecided, a falsification-minded run (interval
+    bounds, longest-edge splits, 1024 attack samples per leaf: cheap boxes, so many small
+    leaves for the falsifier) for the rest. Either may prove or refute; a refutation counts
+    only after onnxruntime confirms it. (Measured on ACAS Xu 1_9 / property 7: the first run
+    alone times out, the second finds the counterexample in 10-20 s.)"""
     t0 = time.perf_counter()
     deadline = t0 + timeout if timeout else None
     net = load_onnx(model)
@@ -324,26 +337,41 @@ def decide_vnnlib(model: str, prop: str, timeout: float | None, domain: str) -> 
         return "unknown", None, None, {"note": "reach.check / reach.LinearProperty are not available"}
     session = _ort_session(model)
     shape = net.meta.get("input_shape") or [1, net.input_dim]
-    info = {"cases": len(spec.cases), "holds": 0, "leaves": 0, "unconfirmed": 0, "load_s": time.perf_counter() - t0}
+    info = {"cases": len(spec.cases), "holds": 0, "leaves": 0, "domain_boxes": 0, "unconfirmed": 0,
+            "load_s": round(time.perf_counter() - t0, 3), "decided_by": []}
     undecided = False
-    for box, polys in spec.cases:
-        left = None if deadline is None else deadline - time.perf_counter()
-        if left is not None and left <= 0:
-            return "timeout", None, None, info
-        r = check(net, box, LinearProperty(polys), domain, timeout=left)
-        info["leaves"] += int((r.stats or {}).get("leaves", 0)) if isinstance(getattr(r, "stats", None), dict) else 0
-        if r.verdict == "holds":
-            info["holds"] += 1
-        elif r.verdict == "violated" and r.counterexample is not None:
-            ok = recheck_counterexample(session, shape, torch.as_tensor(r.counterexample).double().numpy(), box, polys)
-            if ok is not None:
-                info["seconds"] = time.perf_counter() - t0
-                return "sat", ok[0], ok[1], info
-            info["unconfirmed"] += 1
-            undecided = True
-        else:
-            undecided = True
-    info["seconds"] = time.perf_counter() - t0
+    for k, (box, polys) in enumerate(spec.cases):
+        target = LinearProperty(polys)
+        runs = [(domain, split, 1.0 - attack_share, 64), ("interval", "longest", 1.0, 1024)]
+        if attack_share <= 0:
+            runs = runs[:1]
+        decided = False
+        for run_i, (dom, spl, share, attack) in enumerate(runs):
+            left = None if deadline is None else deadline - time.perf_counter()
+            if left is not None and left <= 0:
+                return "timeout", None, None, info
+            # this box's fair share of what is left, then this run's share of that
+            budget = None if left is None else left / (len(spec.cases) - k) * (share if run_i == 0 else 1.0)
+            if budget is None and run_i == 1:
+                break  # without a timeout the first run goes to max_leaves; no second run
+            r = check(net, box, target, dom, timeout=budget, max_leaves=max_leaves, split=spl, attack_samples=attack)
+            st = r.stats if isinstance(getattr(r, "stats", None), dict) else {}
+            info["leaves"] += int(st.get("leaves", 0))
+            info["domain_boxes"] += int(st.get("domain_boxes", 0))
+            if r.verdict == "holds":
+                info["holds"] += 1
+                info["decided_by"].append(f"{dom}/{spl}")
+                decided = True
+                break
+            if r.verdict == "violated" and r.counterexample is not None:
+                ok = recheck_counterexample(session, shape, torch.as_tensor(r.counterexample).double().numpy(), box, polys)
+                if ok is not None:
+                    info["decided_by"].append(f"{dom}/{spl}")
+                    info["seconds"] = round(time.perf_counter() - t0, 3)
+                    return "sat", ok[0], ok[1], info
+                info["unconfirmed"] += 1
+        undecided |= not decided
+    info["seconds"] = round(time.perf_counter() - t0, 3)
     if not undecided:
         return "unsat", None, None, info
     if deadline is not None and time.perf_counter() >= deadline:
@@ -353,11 +381,16 @@ def decide_vnnlib(model: str, prop: str, timeout: float | None, domain: str) -> 
 
 def cmd_vnnlib(args) -> int:
     try:
-        verdict, x, y, info = decide_vnnlib(args.model, args.property, args.timeout, args.domain)
+        verdict, x, y, info = decide_vnnlib(args.model, args.property, args.timeout, args.domain, args.max_leaves, args.split,
+                                            args.attack_share)
     except (InputError, NetworkFormatError, VnnlibError, OSError) as e:
         if args.result:
             _write_result(args.result, "error")
         raise InputError(str(e)) from None
+    except Exception:  # a bug, not bad input: the result file still says so, and the traceback shows it
+        if args.result:
+            _write_result(args.result, "error")
+        raise
     text = _result_text(verdict, x, y)
     if args.result:
         _write_result(args.result, text)
@@ -451,6 +484,11 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("property")
     q.add_argument("--timeout", type=_positive, default=None, help="seconds (VNN-COMP instance timeout)")
     q.add_argument("--result", help="write the VNN-COMP result file here")
+    q.add_argument("--max-leaves", type=int, default=1_000_000,
+                   help="input-splitting budget per input box (default 1e6: the timeout decides)")
+    q.add_argument("--split", default="smear", choices=_SPLITS, help="reach.check's split heuristic (default smear)")
+    q.add_argument("--attack-share", type=float, default=0.5,
+                   help="share of the time for a second, falsification-minded run (interval, longest edge); 0 disables")
     q.add_argument("--verbose", action="store_true", help="print statistics to stderr")
     common(q)
     q.set_defaults(fn=cmd_vnnlib)

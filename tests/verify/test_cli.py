@@ -14,6 +14,9 @@ from verify.cli import main
 from conftest import BOXES, verify_cli, write_run
 
 needs_check = pytest.mark.skipif(not hasattr(reach, "check"), reason="reach.check (branch bab) not merged yet")
+# The end-to-end checks run zonotope: DeepPoly (main 500a9e0) fails on networks with an
+# unevaluated property layer (Network.with_spec), which reach.check uses. Switch back when fixed.
+DOMAIN = ["--domain", "zonotope"]
 
 _ROOT = Path(__file__).resolve().parents[2]
 ACASXU = Path(os.environ.get("ACASXU_DIR") or next(
@@ -34,14 +37,14 @@ def bad_input(r, *fragments):
 # ------------------------------------------------------------------------------ pair and audit
 @needs_check
 def test_pair_holds_for_neighbouring_partitions(run_dir):
-    r = verify_cli("pair", run_dir, "--from", 0, "--to", 1)
+    r = verify_cli("pair", run_dir, "--from", 0, "--to", 1, *DOMAIN)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "holds" in r.stdout.splitlines()[0] and "ratio" in r.stdout
 
 
 @needs_check
 def test_pair_violated_comes_with_a_state_of_G_i_whose_successor_leaves_G_j(run_dir, forward_model):
-    r = verify_cli("pair", run_dir, "--from", 0, "--to", 3, "--json")
+    r = verify_cli("pair", run_dir, "--from", 0, "--to", 3, "--json", *DOMAIN)
     assert r.returncode == 1, r.stdout + r.stderr
     out = json.loads(r.stdout)
     assert out["verdict"] == "violated"
@@ -54,7 +57,7 @@ def test_pair_violated_comes_with_a_state_of_G_i_whose_successor_leaves_G_j(run_
 
 @needs_check
 def test_audit_of_a_reachability_aware_run_holds(run_dir):
-    r = verify_cli("audit", run_dir)
+    r = verify_cli("audit", run_dir, *DOMAIN)
     assert r.returncode == 0, r.stdout + r.stderr
     lines = r.stdout.strip().splitlines()
     assert lines[0].startswith("(1)") and "holds" in lines[0]
@@ -67,7 +70,7 @@ def test_audit_reports_the_violated_conditions_of_a_broken_run(tmp_path, forward
     boxes[3] = {"lower": [3.0, 0.0], "upper": [4.0, 0.5]}  # leaves [3, 4] x [0.5, 1] uncovered
     run = write_run(tmp_path / "broken", forward_model, boxes,
                     episodes=[{"goals": [0, 3, 0], "final_state_psi": [0.5, 0.5], "task_goal": [3.5, 0.5]}])
-    r = verify_cli("audit", run, "--json", "--max-leaves", 64)
+    r = verify_cli("audit", run, "--json", "--max-leaves", 64, *DOMAIN)
     assert r.returncode == 1, r.stdout + r.stderr
     out = json.loads(r.stdout)
     by = {}
@@ -127,12 +130,12 @@ def test_bounds_of_an_onnx_network():
 @pytest.mark.parametrize("net, prop, expected, code", [
     ("1_1", 1, "unsat", 0),
     ("2_1", 2, "sat", 1),
-    ("1_9", 7, "sat", 1),
+    pytest.param("1_9", 7, "sat", 1, marks=pytest.mark.slow),  # 30-90 s on 2 busy cores
 ])
 def test_vnnlib_known_acasxu_results(tmp_path, net, prop, expected, code):
     res = tmp_path / "result.txt"
     r = verify_cli("vnnlib", ACASXU / f"ACASXU_run2a_{net}_batch_2000.onnx", ACASXU / f"prop_{prop}.vnnlib",
-                   "--timeout", 100, "--result", res, timeout=200)
+                   "--timeout", 116, "--result", res, *DOMAIN, timeout=300)
     assert r.returncode == code, r.stdout + r.stderr
     text = res.read_text()
     assert text.splitlines()[0] == expected

@@ -37,7 +37,7 @@ class StandInResult:
     stats: dict = field(default_factory=dict)
 
 
-def stand_in_check(network, input_box, target, domain="deeppoly", *, split_dims=None, seed=0, **_):
+def stand_in_check(network, input_box, target, domain="zonotope", *, split_dims=None, seed=0, **_):
     x = input_box.sample(512, torch.Generator().manual_seed(seed))
     y = network(x)
     bad = ~target.contains(y) if isinstance(target, Box) else target.violated_by(y)
