@@ -91,7 +91,7 @@ def independent_check(onnx_path: Path, prop_path: Path, text: str, attack: int, 
         rng = np.random.default_rng(seed)
         for box, polys in spec.cases:
             lo, hi = box.lower.numpy(), box.upper.numpy()
-            x = rng.uniform(lo, hi, (attack, spec.n_inputs)).astype(np.float32)
+            x = (lo + rng.random((attack, spec.n_inputs)) * (hi - lo)).astype(np.float32)
             x = np.clip(x, lo.astype(np.float32), hi.astype(np.float32))
             ys = np.stack([s.run(None, {inp.name: xi.reshape(shape)})[0].reshape(-1) for xi in x]).astype(np.float64)
             for xi, yi in zip(x, ys):
@@ -136,7 +136,10 @@ def main() -> int:
                 text, stderr = "timeout\n", "killed: did not stop within timeout + 60 s"
             wall = time.perf_counter() - t0
         verdict = text.split("\n", 1)[0].strip()
-        wrong = independent_check(data / onnx_file, data / prop_file, text, args.attack, 0) if verdict in ("sat", "unsat") else ""
+        try:
+            wrong = independent_check(data / onnx_file, data / prop_file, text, args.attack, 0) if verdict in ("sat", "unsat") else ""
+        except Exception as e:  # the check itself failing must not lose the run; it is reported as unchecked
+            wrong = f"independent check failed: {type(e).__name__}: {e}"
         info = {}
         for line in stderr.splitlines():
             if line.startswith("; {"):

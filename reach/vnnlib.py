@@ -227,7 +227,7 @@ def parse_vnnlib(text: str, where: str = "<vnnlib>") -> VnnlibSpec:
                                       f"(got {' + '.join(f'{a:g}*{v}' for v, a in coef.items())})")
                 (v, a), = coef.items()
                 i = int(v[2:])
-                bound = -const / a
+                bound = -const / a + 0.0  # + 0.0: no -0.0 bounds (numpy treats [0, -0] as inverted)
                 if abs(a) != 1.0:  # the division rounds: widen outward so the box read contains the one written
                     bound = math.nextafter(bound, math.inf if a > 0 else -math.inf)
                 if a > 0:

@@ -79,3 +79,11 @@ def test_missing_and_binary_files(tmp_path):
     p.write_bytes(b"\xff\xfe\x00\x81")
     with pytest.raises(VnnlibError, match="bin.vnnlib: not a text file"):
         read_vnnlib(p)
+
+
+def test_zero_bounds_are_positive_zero():
+    s = parse_vnnlib(DECL + "(assert (<= X_0 0))\n(assert (>= X_0 0))\n(assert (<= X_1 1))\n(assert (>= X_1 0))\n"
+                     "(assert (<= Y_0 0))\n")
+    import math
+    box = s.cases[0][0]
+    assert [math.copysign(1, v) for v in box.upper.tolist()] == [1.0, 1.0]
