@@ -58,6 +58,15 @@ class LinearProperty:
             self.b.append(b)
         self.n_out: int = n_out
         self.strict = bool(strict)
+        # rows[j] = the row indices of polytope j, padded with K (a -inf column in `margins`)
+        sizes = [A.shape[0] for A in self.A]
+        K, kmax = sum(sizes), max(sizes)
+        self._rows = torch.full((len(sizes), kmax), K, dtype=torch.long)
+        start = 0
+        for j, k in enumerate(sizes):
+            self._rows[j, :k] = torch.arange(start, start + k)
+            start += k
+        self._single_rows = kmax == 1
 
     @classmethod
     def outside_box(cls, target: Box) -> "LinearProperty":
@@ -89,9 +98,10 @@ class LinearProperty:
         """From row values C y (..., K): per polytope the largest `(A_j y - b_j)` row, (..., J).
         A point is in polytope j when its margin is <= 0 (< 0 if strict)."""
         r = cy - self.d.to(cy.dtype)
-        J = len(self.A)
-        out = torch.full((*r.shape[:-1], J), -torch.inf, dtype=r.dtype)
-        return out.scatter_reduce(-1, self.groups.expand(r.shape), r, reduce="amax")
+        if self._single_rows:
+            return r
+        pad = torch.cat([r, torch.full_like(r[..., :1], -torch.inf)], dim=-1)
+        return pad[..., self._rows].amax(dim=-1)  # (..., J, k_max) -> (..., J)
 
     def violated_by(self, y: torch.Tensor) -> torch.Tensor:
         """bool (...,): whether each output y (..., n_out) lies in some unsafe polytope."""

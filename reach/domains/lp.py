@@ -280,8 +280,11 @@ class LP(Domain):
                             else:
                                 u_k[j] = min(u_k[j], -bound)
                     stats["neurons"] += int(rows.size)
-                    if (l_k > u_k).any():  # only possible through a solver/rounding defect: refuse it
-                        raise LPSolveError(f"lp: inconsistent bounds on layer {k} (lower > upper); not using them")
+                    if (l_k > u_k).any():
+                        if self.sound:  # two sound bounds of one value cannot cross: a defect, refuse it
+                            raise LPSolveError(f"lp: inconsistent bounds on layer {k} (lower > upper); not using them")
+                        mid = (l_k + u_k) / 2  # sound=False: rounding may cross them by an ulp
+                        l_k[:], u_k[:] = np.minimum(l_k, mid), np.maximum(u_k, mid)
             if layers[k].relu:
                 s, t = self._relax_lines(l_k, u_k)
                 S.append(s)
@@ -310,7 +313,8 @@ class LP(Domain):
             for k in range(len(layers)):
                 tight[k][0][bi] = torch.from_numpy(Ls[k])
                 tight[k][1][bi] = torch.from_numpy(Us[k])
-        given = [(zl.to(self.dtype), zh.to(self.dtype)) for zl, zh in tight]
+        # to the working dtype rounding outward (a float32 DeepPoly must not get inner bounds)
+        given = [(b.lower, b.upper) for b in (Box(zl, zh, _check=False).to(self.dtype) for zl, zh in tight)]
         if not self.outputs:
             given[-1] = None
         res = dp.run(network, box, given=given)
