@@ -82,3 +82,35 @@ def test_bound_function_returning_wrong_shape_is_an_error():
             bounds(random_network([2, 3, 2], seed=0), Box([0.0, 0.0], [1.0, 1.0]), "wrong")
     finally:
         DOMAINS.pop("wrong")
+
+
+def test_docs_worked_example_of_a_user_domain():
+    """The example of docs/reach.md: register, bound, check."""
+
+    def midpoint_interval(network, box, *, sound=True, dtype=torch.float64):
+        left, right = box.split(0)
+        a = bounds(network, left, "interval", sound=sound, dtype=dtype)
+        b = bounds(network, right, "interval", sound=sound, dtype=dtype)
+        return Box(torch.minimum(a.lower, b.lower), torch.maximum(a.upper, b.upper))
+
+    register_domain("interval-split", midpoint_interval, overwrite=True)
+    try:
+        net = random_network([3, 16, 2], seed=4)
+        box = Box(-torch.ones(3, dtype=torch.float64), torch.ones(3, dtype=torch.float64))
+        split = bounds(net, box, "interval-split")
+        plain = bounds(net, box, "interval")
+        assert (split.lower >= plain.lower).all() and (split.upper <= plain.upper).all()
+        assert check_sound(net, box, "interval-split").ok
+    finally:
+        DOMAINS.pop("interval-split")
+
+
+def test_reach_demo_prints_every_domain():
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "reach"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    for name in ("interval", "zonotope", "deeppoly"):
+        assert name in r.stdout
+    assert "UNSOUND" not in r.stdout
