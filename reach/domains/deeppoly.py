@@ -60,9 +60,18 @@ def _mv2(A: torch.Tensor, x1: torch.Tensor, x2: torch.Tensor) -> tuple[torch.Ten
 class DeepPoly(Domain):
     name = "deeppoly"
 
-    def __init__(self, sound: bool = True, dtype: torch.dtype = torch.float64, refine_stable: bool = False):
+    def __init__(
+        self,
+        sound: bool = True,
+        dtype: torch.dtype = torch.float64,
+        refine_stable: bool = False,
+        concretize_every_layer: bool = True,
+    ):
         super().__init__(sound, dtype)
         self.refine_stable = refine_stable
+        # False gives plain back-substitution (CROWN-style): concretised on the input box only,
+        # not intersected with interval bounds; it can then be looser than interval.
+        self.concretize_every_layer = concretize_every_layer
 
     # ------------------------------------------------------------------ per-layer quantities
     def _stage(self, lo: torch.Tensor, hi: torch.Tensor):
@@ -111,11 +120,15 @@ class DeepPoly(Domain):
         """Upper bounds of the stacked rows [z_k[rows]; -z_k[rows]], (B, 2R), best over stages."""
         p = params[k]
         eps_k = state["eps"][k]
-        W = p.W[rows]
-        lam = torch.cat([W, -W], dim=0)  # (2R, n): shared by the batch until the first relaxation
-        b = p.b[rows]
-        e = eps_k[:, rows]
-        a = torch.cat([b, -b]) + torch.cat([e, e], dim=1)  # (B, 2R)
+        if rows is None:  # every neuron
+            W, b, e = p.W, p.b, eps_k
+        elif rows.dim() == 1:  # the same neurons for every box
+            W, b, e = p.W[rows], p.b[rows], eps_k[:, rows]
+        else:  # rows (B, R): a different set of neurons per box
+            W, b, e = p.W[rows], p.b[rows], eps_k.gather(1, rows)  # (B, R, n), (B, R), (B, R)
+        # (2R, n), shared by the batch until the first relaxation, or (B, 2R, n)
+        lam = torch.cat([W, -W], dim=-2)
+        a = torch.cat([b, -b], dim=-1) + torch.cat([e, e], dim=1)  # (B, 2R)
         best = None
         for i in range(k - 1, -1, -1):
             # lam is in terms of x_{i+1} = act(z_i); relax that activation, then substitute z_i
@@ -130,7 +143,7 @@ class DeepPoly(Domain):
             else:
                 x1 = q.b - v
                 x2 = 2 * v
-            if i + 1 < k:  # concretise on x_{i+1}'s box (stage k-1 is the interval bound, known)
+            if i + 1 < k and self.concretize_every_layer:  # on x_{i+1}'s box (stage k-1: interval, known)
                 cw, w2 = state["stage"][i + 1]
                 s1, c1 = _mv2(lam, x1, cw)
                 s2, c2 = _mv2(P, x2, w2)
@@ -143,7 +156,8 @@ class DeepPoly(Domain):
                 a_new = a_new + 2 * self.err.u * (a.abs() + s1.abs() + s2.abs())
             a = a_new
             if q.relu:
-                M = torch.addcmul(lam * sl.unsqueeze(1), P, d.unsqueeze(1))  # (B, 2R, n_{i+1})
+                M = lam * sl.unsqueeze(1)  # (B, 2R, n_{i+1})
+                M.addcmul_(P, d.unsqueeze(1))
             else:
                 M = lam
             lam = torch.matmul(M, q.W)  # (B, 2R, n_i)
@@ -161,6 +175,20 @@ class DeepPoly(Domain):
             val = self.err.up(val + 2 * self.err.u * (c1.abs() + c2.abs() + a.abs()))
         return val if best is None else torch.minimum(best, val)
 
+    @staticmethod
+    def _rows(unstable: torch.Tensor) -> torch.Tensor:
+        """The neurons to back-substitute for: those unstable in some box, shared by the batch
+        (1-D), or, when boxes have few unstable neurons each but many in all, per box: (B, R)
+        indices with each box's unstable neurons first, padded with distinct stable ones."""
+        union = torch.nonzero(unstable.any(dim=0)).flatten()
+        if unstable.shape[0] == 1:
+            return union
+        r_max = int(unstable.sum(dim=1).max())
+        if 2 * r_max >= union.numel():
+            return union
+        order = torch.argsort((~unstable).to(torch.int8), dim=1, stable=True)
+        return order[:, :r_max]
+
     # ------------------------------------------------------------------ entry point
     def run(self, network: Network, box: Box, given: list[LayerBounds | None] | None = None) -> Result:
         """`given[k]`, if set, are known sound bounds of layer k's pre-activation (e.g. from LP)
@@ -170,25 +198,52 @@ class DeepPoly(Domain):
         L = len(params)
         state = {"B": lo.shape[0], "eps": [], "v": [], "relax": [], "stage": [self._stage(lo, hi)]}
         x_lo, x_hi = lo, hi
+        ibp = (lo, hi)  # plain interval propagation alongside, intersected in at every layer
         layer_bounds: list[LayerBounds] = []
         linear = None
         for k, p in enumerate(params):
-            mag = self.magnitude(p, x_lo, x_hi) if self.sound else torch.zeros(x_lo.shape[0], p.n_out, dtype=self.dtype)
-            eps = self.network_error(p, mag)
-            state["eps"].append(eps if isinstance(eps, torch.Tensor) else torch.zeros_like(mag))
+            if self.sound:
+                mag = self.magnitude(p, x_lo, x_hi)
+                state["eps"].append(self.network_error(p, mag))
+            else:
+                mag = torch.zeros(x_lo.shape[0], p.n_out, dtype=self.dtype)
+                state["eps"].append(mag)
             state["v"].append(self._subst_error(p, mag))
             z_lo, z_hi = interval_affine(self, p, x_lo, x_hi, mag if self.sound else None)
+            if k > 0 and self.concretize_every_layer:
+                ibp = interval_affine(self, p, *ibp)
+                z_lo, z_hi = torch.maximum(z_lo, ibp[0]), torch.minimum(z_hi, ibp[1])
             last = k == L - 1
             if k > 0:
-                if last or not p.relu or self.refine_stable:
-                    rows = torch.arange(p.n_out)
-                else:
-                    rows = torch.nonzero(((z_lo < 0) & (z_hi > 0)).any(dim=0)).flatten()
-                if rows.numel():
+                unstable = (z_lo < 0) & (z_hi > 0)
+                every = last or not p.relu or self.refine_stable
+                rows = None if every else self._rows(unstable)
+                if rows is None or rows.numel():
                     best, lin = self._backsubstitute(params, k, rows, state, keep_linear=last)
-                    R = rows.numel()
-                    z_hi[:, rows] = torch.minimum(z_hi[:, rows], best[:, :R])
-                    z_lo[:, rows] = torch.maximum(z_lo[:, rows], -best[:, R:])
+                    R = p.n_out if rows is None else rows.shape[-1]
+                    new_hi, new_lo = best[:, :R], -best[:, R:]
+                    if rows is None:
+                        old_hi, old_lo, keep = z_hi, z_lo, None
+                    elif rows.dim() == 1:
+                        old_hi, old_lo, keep = z_hi[:, rows], z_lo[:, rows], unstable[:, rows]
+                    else:
+                        old_hi, old_lo, keep = z_hi.gather(1, rows), z_lo.gather(1, rows), unstable.gather(1, rows)
+                    if self.concretize_every_layer:
+                        new_hi = torch.minimum(old_hi, new_hi)
+                        new_lo = torch.maximum(old_lo, new_lo)
+                    if keep is not None:
+                        # only where unstable in this box, so a box's bounds do not depend on
+                        # which other boxes share its batch
+                        new_hi = torch.where(keep, new_hi, old_hi)
+                        new_lo = torch.where(keep, new_lo, old_lo)
+                    if rows is None:
+                        z_hi, z_lo = new_hi, new_lo
+                    elif rows.dim() == 1:
+                        z_hi[:, rows] = new_hi
+                        z_lo[:, rows] = new_lo
+                    else:
+                        z_hi = z_hi.scatter(1, rows, new_hi)
+                        z_lo = z_lo.scatter(1, rows, new_lo)
                     if lin is not None:
                         lam, a = lin
                         linear = LinearBounds(-lam[:, R:], -a[:, R:], lam[:, :R], a[:, :R])
@@ -196,9 +251,12 @@ class DeepPoly(Domain):
                 g_lo, g_hi = given[k]
                 z_lo, z_hi = torch.maximum(z_lo, g_lo.to(self.dtype)), torch.minimum(z_hi, g_hi.to(self.dtype))
             layer_bounds.append((z_lo, z_hi))
+            if k == 0:
+                ibp = (z_lo, z_hi)
             if p.relu:
                 state["relax"].append(self._relaxation(z_lo, z_hi))
                 x_lo, x_hi = interval_relu(z_lo, z_hi)
+                ibp = interval_relu(*ibp)
             else:
                 state["relax"].append(None)
                 x_lo, x_hi = z_lo, z_hi
