@@ -204,7 +204,8 @@ class DeepPoly(Domain):
         for k, p in enumerate(params):
             if self.sound:
                 mag = self.magnitude(p, x_lo, x_hi)
-                state["eps"].append(self.network_error(p, mag))
+                eps = self.network_error(p, mag)  # 0.0 (a float) for unevaluated layers (with_spec)
+                state["eps"].append(eps if isinstance(eps, torch.Tensor) else torch.zeros_like(mag))
             else:
                 mag = torch.zeros(x_lo.shape[0], p.n_out, dtype=self.dtype)
                 state["eps"].append(mag)
