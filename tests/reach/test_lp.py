@@ -143,3 +143,22 @@ def test_unsound_mode_is_tighter_and_matches_the_primal_value():
     tight, sound = reach.bounds(net, box, "lp", sound=False), reach.bounds(net, box, "lp")
     assert inside(tight, sound, 0.0)
     assert (sound.width - tight.width).max() < 1e-4
+
+
+# ------------------------------------------------------------------ property tests (reach.testing)
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+
+from conftest import examples  # noqa: E402
+from reach.testing import candidate_points, check_sound, network_and_box  # noqa: E402
+
+
+@settings(max_examples=examples(40), deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(network_and_box(max_depth=3, max_width=8, max_input_dim=3))
+def test_lp_domains_are_sound_on_random_networks(case):
+    """Random scales (1e-6 to 1e3), dead neurons, thin, wide, point and far boxes: the solver
+    meets badly conditioned problems here; a fallback must keep the bound sound."""
+    net, box = case
+    pts = candidate_points(net, box, samples=64, pgd_starts=2, pgd_steps=8, seed=0)
+    for name in ("lp", "deeppoly+lp"):
+        r = check_sound(net, box, name, points=pts)
+        assert r.ok, f"{r}; input {r.input.tolist()} bounds {r.bounds}"
