@@ -72,8 +72,10 @@ def tightness(widths, radius, seeds):
 
 
 def bab(widths, radius, seeds, max_leaves=1024, domain="deeppoly"):
-    """Inclusion problems that hold: target = the LP (or DeepPoly) range widened by 2%, decided
-    by splitting; plus the 1,024-leaf wall time of a target that is too tight to decide."""
+    """Two inclusion problems per network: "decide", a target halfway between the sampled range
+    and DeepPoly's bound of the whole box (holds; needs splitting, may exhaust 1,024 leaves), and
+    "near", a target 5% outside the sampled range towards DeepPoly's bound (usually violated:
+    the time to find and confirm a counterexample)."""
     out = []
     for s in seeds:
         net, box = random_net(widths, s), random_box(widths[0], s, radius)
@@ -82,9 +84,8 @@ def bab(widths, radius, seeds, max_leaves=1024, domain="deeppoly"):
         lo, hi = y.min(0).values, y.max(0).values
         # holds: halfway between the sampled range and DeepPoly's bound of the whole box
         holds_t = reach.Box(torch.minimum(lo, (lo + ref.lower) / 2), torch.maximum(hi, (hi + ref.upper) / 2))
-        # close to the sampled range: most likely holds, but needs more leaves than the budget
         tight_t = reach.Box(lo + 0.05 * (ref.lower - lo), hi + 0.05 * (ref.upper - hi))
-        for name, target in (("decide", holds_t), ("budget", tight_t)):
+        for name, target in (("decide", holds_t), ("near", tight_t)):
             reach.check(net, box, target, domain=domain, max_leaves=8)  # warm-up (allocations)
             t = time.perf_counter()
             r = reach.check(net, box, target, domain=domain, max_leaves=max_leaves)
@@ -128,7 +129,7 @@ def main():
             tightness([3, 10, 10, 10, 2], 0.5, range(n)),
         ],
         "lp_timing": [lp_timing([15, 32, 32, 5], r, range(n)) for r in (0.1, 0.3)],
-        "bab": bab([15, 32, 32, 5], 0.2, range(n)) + bab([5] + [50] * 6 + [5], 0.05, range(max(1, n // 2))),
+        "bab": bab([15, 32, 32, 5], 0.2, range(n)) + bab([5] + [50] * 6 + [5], 0.25, range(max(1, n // 2))),
     }
     print(f"{'network':>16} {'radius':>6} " + " ".join(f"{d:>12}" for d in DOMAINS) + f" {'lp 1st s':>9} {'lp s':>7} {'milp s':>7}")
     for r in results["tightness"]:

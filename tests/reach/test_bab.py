@@ -230,3 +230,35 @@ def test_ratio_volumes_are_over_split_dims_only():
     assert (r.leaves.lower[:, 2] == 0.5).all() and (r.leaves.upper[:, 2] == 0.5).all()
     assert (torch.prod(r.leaves.width[:, :2], dim=1) >= 0.2 - 1e-12).all()
     assert_partition(r.leaves, box)
+
+
+def test_never_holds_inside_the_exact_range_and_the_witness_region_is_found():
+    """The exact minimum is attained at its witness: a target that cuts 1% off the exact range
+    cannot hold, and the search should find a violation (the witness is a starting hint)."""
+    net, box = random_net([2, 6, 6, 1], 12), random_box(2, 12)
+    ex = reach.exact_bounds(net, box)
+    cut = 0.01 * (ex.upper - ex.lower)
+    for target in (reach.Box(ex.lower + cut, ex.upper + 1.0), reach.Box(ex.lower - 1.0, ex.upper - cut)):
+        res = reach.check(net, box, target, max_leaves=512)
+        assert res.verdict == "violated"
+        assert_valid_counterexample(net, box, LinearProperty.outside_box(target), res)
+    pad = 0.02 * (ex.upper - ex.lower) + 1e-6
+    res = reach.check(net, box, reach.Box(ex.solver_lower - pad, ex.solver_upper + pad), max_leaves=4096)
+    assert res.verdict == "holds"  # the exact range is inside, with room for DeepPoly to prove it
+
+
+def test_polytopes_with_several_rows():
+    """Unions of multi-row polytopes; each verdict must agree with dense sampling."""
+    net, box = random_net([2, 8, 8, 2], 13), random_box(2, 13)
+    lo, hi = sampled_range(net, box)
+    both_high = (-torch.eye(2), -(hi - 0.2 * (hi - lo)))  # y0 and y1 both in their top 20%
+    impossible = (-torch.eye(2), -(hi + 1.0))
+    low0 = (torch.tensor([[1.0, 0.0]]), lo[:1] + 0.5 * (hi[:1] - lo[:1]))  # y0 in its lower half
+    y = net(box.sample(50000, generator=torch.Generator().manual_seed(1)))
+    for unsafe, expect in (([impossible], "holds"), ([impossible, low0], "violated"), ([both_high, impossible], "violated")):
+        prop = LinearProperty(unsafe)
+        assert bool(prop.violated_by(y).any()) == (expect == "violated")
+        res = reach.check(net, box, prop, max_leaves=2048)
+        assert res.verdict == expect
+        if expect == "violated":
+            assert_valid_counterexample(net, box, prop, res)
