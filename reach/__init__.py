@@ -3,6 +3,8 @@
     import reach
     net = reach.Network.from_torch(module)
     out = reach.bounds(net, reach.Box(lower, upper), domain="deeppoly")   # a reach.Box
+    res = reach.check(net, input_box, target_box)        # .verdict: holds / violated / unknown
+    ex = reach.exact_bounds(net, box)                    # MILP reference, with witness inputs
 
 Domains by name in `reach.DOMAINS`; every bound is sound for the network as torch evaluates it
 in float32 and float64 unless `sound=False` (see docs/reach.md). `reach` imports nothing from
