@@ -162,3 +162,13 @@ def test_lp_domains_are_sound_on_random_networks(case):
     for name in ("lp", "deeppoly+lp"):
         r = check_sound(net, box, name, points=pts)
         assert r.ok, f"{r}; input {r.input.tolist()} bounds {r.bounds}"
+
+
+@settings(max_examples=examples(40), deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(network_and_box(max_depth=3, max_width=3, max_input_dim=2))
+def test_lp_domains_are_sound_on_tiny_networks_with_wide_boxes(case):
+    net, box = case
+    pts = candidate_points(net, box, samples=128, pgd_starts=4, pgd_steps=12, seed=0)
+    for name in ("lp", "deeppoly+lp"):
+        r = check_sound(net, box, name, points=pts)
+        assert r.ok, f"{r}; input {r.input.tolist()} bounds {r.bounds}"
