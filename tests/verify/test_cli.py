@@ -14,9 +14,8 @@ from verify.cli import main
 from conftest import BOXES, verify_cli, write_run
 
 needs_check = pytest.mark.skipif(not hasattr(reach, "check"), reason="reach.check (branch bab) not merged yet")
-# The end-to-end checks run zonotope: DeepPoly (main 500a9e0) fails on networks with an
-# unevaluated property layer (Network.with_spec), which reach.check uses. Switch back when fixed.
-DOMAIN = ["--domain", "zonotope"]
+# the end-to-end checks run the default domain (deeppoly); set e.g. ["--domain", "zonotope"] to vary
+DOMAIN: list[str] = []
 
 _ROOT = Path(__file__).resolve().parents[2]
 ACASXU = Path(os.environ.get("ACASXU_DIR") or next(
@@ -130,7 +129,7 @@ def test_bounds_of_an_onnx_network():
 @pytest.mark.parametrize("net, prop, expected, code", [
     ("1_1", 1, "unsat", 0),
     ("2_1", 2, "sat", 1),
-    pytest.param("1_9", 7, "sat", 1, marks=pytest.mark.slow),  # 30-90 s on 2 busy cores
+    pytest.param("1_9", 7, "sat", 1, marks=pytest.mark.slow),  # 40-90 s on 2 busy cores
 ])
 def test_vnnlib_known_acasxu_results(tmp_path, net, prop, expected, code):
     res = tmp_path / "result.txt"
