@@ -1,0 +1,233 @@
+"""TD3 (Fujimoto et al., 2018), lean enough that the update is not the Python overhead.
+
+What makes it lean (the update is the cost of a hierarchical agent, not the simulator):
+- float32 everywhere; a preallocated replay buffer of torch tensors; sampled batches are
+  gathered into preallocated tensors (`index_select(out=...)`), target noise drawn in place.
+- the twin critics are one module whose weights are stacked `(2, n_in, n_out)`: both Q heads
+  are one batched matrix product per layer (`baddbmm`), one backward, one optimiser step.
+- Adam with `fused=True` (falls back to `foreach=True`); the actor's gradient is taken with
+  `torch.autograd.grad` over the actor's parameters only, so no critic weight gradient is
+  computed for it; target networks follow by one `_foreach_lerp_`.
+
+`TD3.update()` is one critic step and (every `policy_freq`) one actor step. The class knows
+nothing of goals: the levels (Controller, Tutor, HIRO's high level) build its inputs.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from .config import TD3Config
+
+__all__ = ["Actor", "TwinCritic", "ReplayBuffer", "TD3", "make_adam"]
+
+
+def make_adam(params, lr: float, weight_decay: float = 0.0) -> torch.optim.Optimizer:
+    params = list(params)
+    try:
+        return torch.optim.Adam(params, lr=lr, weight_decay=weight_decay, fused=True)
+    except (RuntimeError, TypeError):  # fused Adam not built for this device
+        return torch.optim.Adam(params, lr=lr, weight_decay=weight_decay, foreach=True)
+
+
+def mlp(n_in: int, hidden: tuple[int, ...], n_out: int) -> nn.Sequential:
+    layers, last = [], n_in
+    for h in hidden:
+        layers += [nn.Linear(last, h), nn.ReLU()]
+        last = h
+    layers.append(nn.Linear(last, n_out))
+    return nn.Sequential(*layers)
+
+
+class Actor(nn.Module):
+    """max_action * tanh(MLP(x)); `max_action` is per action dimension."""
+
+    def __init__(self, n_in: int, n_act: int, hidden: tuple[int, ...], max_action):
+        super().__init__()
+        self.net = mlp(n_in, hidden, n_act)
+        self.register_buffer("max_action", torch.as_tensor(max_action, dtype=torch.float32).expand(n_act).clone())
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.max_action * torch.tanh(self.net(x))
+
+
+class TwinCritic(nn.Module):
+    """Q1 and Q2 as one stacked MLP: weights (2, n_in, n_out), output (2, B, 1)."""
+
+    def __init__(self, n_in: int, hidden: tuple[int, ...]):
+        super().__init__()
+        sizes = [n_in, *hidden, 1]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for a, b in zip(sizes[:-1], sizes[1:]):
+            bound = 1.0 / math.sqrt(a)  # nn.Linear's default initialisation, per head
+            self.weights.append(nn.Parameter(torch.empty(2, a, b).uniform_(-bound, bound)))
+            self.biases.append(nn.Parameter(torch.empty(2, 1, b).uniform_(-bound, bound)))
+
+    def forward(self, x: torch.Tensor, heads: int = 2) -> torch.Tensor:
+        """x: (B, n_in) -> (heads, B, 1); heads=1 evaluates Q1 only (the actor's loss)."""
+        h = x.unsqueeze(0).expand(heads, *x.shape)
+        last = len(self.weights) - 1
+        for i, (W, b) in enumerate(zip(self.weights, self.biases)):
+            h = torch.baddbmm(b[:heads], h, W[:heads])
+            if i < last:
+                h = torch.relu(h)
+        return h
+
+
+class ReplayBuffer:
+    """A ring buffer of float32 tensors, allocated once. Fields by name, each (capacity, dim)."""
+
+    def __init__(self, capacity: int, dims: dict[str, int], batch_size: int, seed: int = 0):
+        self.capacity, self.batch_size = int(capacity), int(batch_size)
+        self.data = {k: torch.zeros(self.capacity, d, dtype=torch.float32) for k, d in dims.items()}
+        self.batch = {k: torch.zeros(self.batch_size, d, dtype=torch.float32) for k, d in dims.items()}
+        self._idx = torch.zeros(self.batch_size, dtype=torch.long)
+        self.gen = torch.Generator().manual_seed(seed)
+        self.ptr, self.size = 0, 0
+
+    def add(self, **row) -> int:
+        i = self.ptr
+        for k, v in row.items():
+            self.data[k][i] = torch.as_tensor(v, dtype=torch.float32)
+        self.ptr = (i + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+        return i
+
+    def sample(self) -> dict[str, torch.Tensor]:
+        """A batch drawn uniformly with replacement into the preallocated batch tensors
+        (overwritten by the next call)."""
+        torch.randint(0, self.size, (self.batch_size,), generator=self.gen, out=self._idx)
+        for k, t in self.data.items():
+            torch.index_select(t, 0, self._idx, out=self.batch[k])
+        return self.batch
+
+    def state_dict(self) -> dict:
+        n = self.size
+        return {"data": {k: v[:n].clone() for k, v in self.data.items()}, "ptr": self.ptr,
+                "size": n, "gen": self.gen.get_state()}
+
+    def load_state_dict(self, s: dict) -> None:
+        n = s["size"]
+        for k, v in s["data"].items():
+            self.data[k][:n] = v
+        self.ptr, self.size = s["ptr"], n
+        self.gen.set_state(s["gen"])
+
+
+class TD3:
+    """TD3 on inputs `x` (already including any goal) and actions in [-max_action, max_action].
+
+    The buffer holds `x`, `a`, `r`, `x2` (the next input) and `done`."""
+
+    def __init__(self, n_in: int, n_act: int, max_action, cfg: TD3Config, seed: int = 0):
+        self.cfg, self.n_in, self.n_act = cfg, n_in, n_act
+        self.actor = Actor(n_in, n_act, cfg.hidden, max_action)
+        self.critic = TwinCritic(n_in + n_act, cfg.hidden)
+        self.actor_target = Actor(n_in, n_act, cfg.hidden, max_action)
+        self.critic_target = TwinCritic(n_in + n_act, cfg.hidden)
+        self.actor_target.load_state_dict(self.actor.state_dict())
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        for p in (*self.actor_target.parameters(), *self.critic_target.parameters()):
+            p.requires_grad_(False)
+        self.actor_params = list(self.actor.parameters())
+        self.critic_params = list(self.critic.parameters())
+        self.actor_opt = make_adam(self.actor_params, cfg.actor_lr)
+        self.critic_opt = make_adam(self.critic_params, cfg.critic_lr, cfg.critic_weight_decay)
+        self._online = self.actor_params + self.critic_params
+        self._target = list(self.actor_target.parameters()) + list(self.critic_target.parameters())
+        self.buffer = ReplayBuffer(cfg.buffer_size, {"x": n_in, "a": n_act, "r": 1, "x2": n_in, "done": 1},
+                                   cfg.batch_size, seed)
+        self.max_action = self.actor.max_action
+        self._noise = torch.zeros(cfg.batch_size, n_act)
+        self._xa = torch.zeros(cfg.batch_size, n_in + n_act)    # critic input, reused
+        self._x2a = torch.zeros(cfg.batch_size, n_in + n_act)
+        self._act_in = torch.zeros(1, n_in)
+        self.rng = np.random.default_rng(seed)
+        self.total_updates = 0
+        self._last_loss = torch.tensor(float("nan"))
+
+    # ----------------------------------------------------------------------------- acting
+    @torch.no_grad()
+    def act(self, x: np.ndarray, noise: float = 0.0) -> np.ndarray:
+        """The deterministic action for one input, plus Gaussian noise of sigma `noise`, clipped."""
+        self._act_in[0] = torch.from_numpy(np.asarray(x, dtype=np.float32))
+        a = self.actor(self._act_in)[0].numpy().astype(np.float64)
+        if noise > 0:
+            a += self.rng.normal(0.0, noise, size=a.shape)
+        m = self.max_action.numpy()
+        return np.clip(a, -m, m)
+
+    @torch.no_grad()
+    def act_batch(self, x: torch.Tensor) -> torch.Tensor:
+        return self.actor(x)
+
+    # ----------------------------------------------------------------------------- learning
+    def update(self) -> None:
+        if self.buffer.size < self.cfg.batch_size:
+            return
+        b = self.buffer.sample()
+        x, a, r, x2, done = b["x"], b["a"], b["r"], b["x2"], b["done"]
+        cfg = self.cfg
+        with torch.no_grad():
+            self._noise.normal_(0.0, cfg.policy_noise).clamp_(-cfg.noise_clip, cfg.noise_clip)
+            a2 = self.actor_target(x2) + self._noise
+            a2 = torch.maximum(torch.minimum(a2, self.max_action), -self.max_action)
+            self._x2a[:, : self.n_in] = x2
+            self._x2a[:, self.n_in:] = a2
+            q_next = self.critic_target(self._x2a).amin(dim=0)  # (B, 1)
+            y = r + cfg.gamma * (1.0 - done) * q_next
+        self._xa[:, : self.n_in] = x
+        self._xa[:, self.n_in:] = a
+        q = self.critic(self._xa)  # (2, B, 1)
+        y2 = y.unsqueeze(0).expand_as(q)
+        loss = F.smooth_l1_loss(q, y2) if cfg.critic_loss == "huber" else F.mse_loss(q, y2)
+        loss = loss * 2.0  # the sum of the two heads' mean losses, as in TD3
+        self.critic_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.critic_opt.step()
+        self.total_updates += 1
+        self._last_loss = loss.detach()
+        if self.total_updates % cfg.policy_freq == 0:
+            self.update_actor(x)
+            torch._foreach_lerp_(self._target, self._online, cfg.tau)
+
+    @property
+    def last_critic_loss(self) -> float:
+        return float(self._last_loss)
+
+    def update_actor(self, x: torch.Tensor, extra_loss=None) -> None:
+        pi = self.actor(x)
+        q1 = self.critic(torch.cat([x, pi], dim=1), heads=1)
+        loss = -q1.mean()
+        if extra_loss is not None:
+            loss = loss + extra_loss(x, pi)
+        grads = torch.autograd.grad(loss, self.actor_params)
+        for p, g in zip(self.actor_params, grads):
+            p.grad = g
+        self.actor_opt.step()
+
+    # ----------------------------------------------------------------------------- state
+    def state_dict(self) -> dict:
+        return {
+            "actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
+            "actor_target": self.actor_target.state_dict(), "critic_target": self.critic_target.state_dict(),
+            "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
+            "buffer": self.buffer.state_dict(), "rng": self.rng.bit_generator.state,
+            "total_updates": self.total_updates,
+        }
+
+    def load_state_dict(self, s: dict) -> None:
+        self.actor.load_state_dict(s["actor"])
+        self.critic.load_state_dict(s["critic"])
+        self.actor_target.load_state_dict(s["actor_target"])
+        self.critic_target.load_state_dict(s["critic_target"])
+        self.actor_opt.load_state_dict(s["actor_opt"])
+        self.critic_opt.load_state_dict(s["critic_opt"])
+        self.buffer.load_state_dict(s["buffer"])
+        self.rng.bit_generator.state = s["rng"]
+        self.total_updates = s["total_updates"]
