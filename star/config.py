@@ -113,6 +113,7 @@ class RunConfig:
     goal_sequence_episodes: int = 5   # evaluation episodes whose Commander goals are saved
     l: int = 10                       # the Tutor's (HIRO high level's) action period
     device: str = "cpu"
+    threads: int = 1                  # torch threads: 1 is fastest for these small nets on a shared CPU
 
 
 @dataclass

@@ -149,6 +149,7 @@ class TD3:
         self._act_in = torch.zeros(1, n_in)
         self.rng = np.random.default_rng(seed)
         self.total_updates = 0
+        self.actor_extra_loss = None  # f(x, pi) -> scalar added to the actor's loss (HRAC)
         self._last_loss = torch.tensor(float("nan"))
 
     # ----------------------------------------------------------------------------- acting
@@ -167,10 +168,13 @@ class TD3:
         return self.actor(x)
 
     # ----------------------------------------------------------------------------- learning
-    def update(self) -> None:
-        if self.buffer.size < self.cfg.batch_size:
-            return
-        b = self.buffer.sample()
+    def update(self, batch: dict | None = None) -> None:
+        """One TD3 step on `batch` (default: a fresh sample of the buffer)."""
+        if batch is None:
+            if self.buffer.size < self.cfg.batch_size:
+                return
+            batch = self.buffer.sample()
+        b = batch
         x, a, r, x2, done = b["x"], b["a"], b["r"], b["x2"], b["done"]
         cfg = self.cfg
         with torch.no_grad():
@@ -193,7 +197,7 @@ class TD3:
         self.total_updates += 1
         self._last_loss = loss.detach()
         if self.total_updates % cfg.policy_freq == 0:
-            self.update_actor(x)
+            self.update_actor(x, self.actor_extra_loss)
             torch._foreach_lerp_(self._target, self._online, cfg.tau)
 
     @property

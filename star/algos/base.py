@@ -1,0 +1,255 @@
+"""One hierarchical agent; the algorithms are its configurations (STAR, GARA, HIRO, HRAC).
+
+    agent = make_agent("star", cfg, env)        # see star.algos
+    a = agent.act(obs, explore=True)            # every step
+    agent.observe(obs, a, reward, next_obs, info)
+    agent.end_episode(final_obs, learn=True)    # refinement happens here
+
+Levels, from the top:
+- Commander (STAR, GARA): a target box every k steps (star.commander).
+- Tutor (STAR; HIRO/HRAC's high level): a subgoal every l steps, conditioned on the target box
+  (STAR) or the task goal (HIRO) (star.tutor).
+- Controller: an action every step toward the subgoal (STAR, HIRO) or the centre of the target
+  box (GARA) (star.controller).
+
+The training loop (star.train) sees only `act / observe / end_episode / state_dict`; a SAC-based
+agent (LESSON) plugs in by implementing the same five methods (`Agent` below).
+"""
+from __future__ import annotations
+
+import time
+from typing import Protocol
+
+import numpy as np
+
+from ..commander import Commander
+from ..config import Config
+from ..controller import Controller
+from ..forward_model import ForwardModel, TransitionStore
+from ..partition import Partition
+from ..refine import refine
+from ..tutor import Tutor
+
+__all__ = ["Agent", "HierarchicalAgent"]
+
+
+class Agent(Protocol):
+    def act(self, obs: np.ndarray, explore: bool) -> np.ndarray: ...
+    def observe(self, obs, action, reward: float, next_obs, info: dict) -> None: ...
+    def end_episode(self, final_obs, learn: bool) -> dict: ...
+    def state_dict(self) -> dict: ...
+    def load_state_dict(self, s: dict) -> None: ...
+
+
+class HierarchicalAgent:
+    use_commander = True
+    use_tutor = True
+    tutor_context = "box"  # "box" (STAR) | "goal" (HIRO)
+
+    def __init__(self, cfg: Config, env):
+        u = env.unwrapped
+        self.spec = u.oracle
+        self.cfg, seed = cfg, cfg.run.seed
+        self.obs_dim = env.observation_space.shape[0]
+        self.act_space = env.action_space
+        self.act_dim = env.action_space.shape[0]
+        self.psi_idx = np.asarray(self.spec.indices)
+        self.d = len(self.psi_idx)
+        self.rng = np.random.default_rng(seed + 17)
+        self.k, self.l = cfg.commander.k, cfg.run.l
+        max_action = float(env.action_space.high[0])
+        self.controller = Controller(self.obs_dim, self.psi_idx, self.act_dim, max_action, cfg.controller, seed)
+        if self.use_commander:
+            self.partition = Partition.from_oracle(self.spec)
+            self.commander = Commander(len(self.partition), cfg.commander, seed)
+            self.store = TransitionStore(cfg.commander.buffer_size, self.d)
+            self.fm = ForwardModel(self.spec.low, self.spec.high, cfg.forward_model, seed)
+        if self.use_tutor:
+            ctx = 2 * self.d if self.tutor_context == "box" else self.spec.goal_dim
+            self.tutor = Tutor(self.obs_dim, ctx, self.psi_idx, self.spec.subgoal_scale, self.l, self.act_dim,
+                               cfg.tutor, seed=seed)
+        self.total_steps = 0
+        self.timers = {"commander": 0.0, "refine": 0.0, "forward_model": 0.0}
+        self.refinements = 0
+        self._begin_episode()
+
+    # ----------------------------------------------------------------------------- episode
+    def _begin_episode(self) -> None:
+        self.t = 0
+        self.goal_sequence: list[int] = []
+        self.edges: list[tuple[int, int]] = []
+        self.cmd = None     # pending Commander decision
+        self.tut = None     # pending Tutor decision
+        self.subgoal = None  # absolute psi target of the Controller
+        self.ctrl_dist = []  # the Controller's distance to its subgoal, per step
+
+    def _goal_box(self) -> int:
+        p = np.array((self.spec.low + self.spec.high) / 2)
+        p[: self.spec.goal_dim] = self.task_goal
+        return self.partition.lookup(p)
+
+    # ----------------------------------------------------------------------------- acting
+    def act(self, obs: np.ndarray, explore: bool = True) -> np.ndarray:
+        psi = obs[self.psi_idx]
+        if self.use_tutor and self.t % self.l == 0:
+            self._close_tutor(obs)  # before the Commander moves on: its reward is toward the old target
+        if self.use_commander and self.t % self.k == 0:
+            self._decide(obs, psi, explore)
+        if self.use_tutor and self.t % self.l == 0:
+            ctx = self._context()
+            delta = self.tutor.act(obs, ctx, explore)
+            self.tut = {"obs": obs.copy(), "ctx": ctx, "delta": delta, "seq_obs": np.zeros((self.l, self.obs_dim)),
+                        "seq_act": np.zeros((self.l, self.act_dim)), "n": 0, "rext": 0.0}
+            self.subgoal = psi + delta
+        if explore and self.total_steps < self.cfg.run.start_steps:
+            return self.rng.uniform(self.act_space.low, self.act_space.high)
+        return self.controller.act(obs, self.subgoal, explore)
+
+    def _decide(self, obs, psi, explore: bool) -> None:
+        t0 = time.perf_counter()
+        self._close_commander(obs)
+        start, gbox = self.partition.lookup(psi), self._goal_box()
+        target = self.commander.select(start, gbox, explore)
+        self.cmd = {"start": start, "gbox": gbox, "target": target, "psi": psi.copy(), "best": -np.inf, "n": 0}
+        self.goal_sequence.append(target)
+        self.edges.append((start, target))
+        if not self.use_tutor:
+            self.subgoal = self.partition.centers()[target]
+        self.timers["commander"] += time.perf_counter() - t0
+
+    def _context(self) -> np.ndarray:
+        if self.tutor_context == "box":
+            j = self.cmd["target"]
+            return np.concatenate([self.partition.lowers[j], self.partition.uppers[j]])
+        return np.asarray(self.task_goal, dtype=float)
+
+    def tutor_reward(self, next_obs) -> float:
+        if self.tutor_context == "box":
+            c = self.partition.centers()[self.cmd["target"]]
+            return -float(np.linalg.norm(next_obs[self.psi_idx] - c)) * self.cfg.tutor.reward_scale
+        return self.tut["rext"] * self.cfg.tutor.reward_scale
+
+    def observe(self, obs, action, reward, next_obs, info, learn: bool = True) -> None:
+        self.task_goal = np.asarray(info["goal"], dtype=float)
+        r_c = self.controller.observe(obs, self.subgoal, action, next_obs) if learn else \
+            self.controller.reward(self.subgoal, next_obs)
+        self.ctrl_dist.append(-r_c / max(self.cfg.controller.reward_scale, 1e-12))
+        if self.tut is not None:
+            n = self.tut["n"]
+            self.tut["seq_obs"][n], self.tut["seq_act"][n] = obs, action
+            self.tut["n"], self.tut["rext"] = n + 1, self.tut["rext"] + reward
+        if self.cmd is not None:
+            self.cmd["n"] += 1
+            self.cmd["best"] = max(self.cmd["best"], reward)
+        self.t += 1
+        self.total_steps += learn
+        self._learn = learn
+        if learn:
+            self.controller.update()
+            if self.use_tutor and self.t % self.l == 0:
+                self.tutor.update(self.controller)
+
+    def reset(self, obs, info) -> None:
+        """Call after env.reset: the task goal is part of the Commander's and HIRO's input."""
+        self._begin_episode()
+        self.task_goal = np.asarray(info["goal"], dtype=float)
+
+    # ----------------------------------------------------------------------------- closing windows
+    def _close_tutor(self, obs) -> None:
+        tut, self.tut = self.tut, None
+        if tut is None or not getattr(self, "_learn", False) or tut["n"] < self.l:
+            return
+        r = self.tutor_reward(obs)
+        self.tutor.observe(tut["obs"], tut["ctx"], tut["delta"], r, obs, tut["ctx"], tut["seq_obs"], tut["seq_act"])
+
+    def _close_commander(self, obs) -> None:
+        cmd, self.cmd = self.cmd, None
+        if cmd is None or not getattr(self, "_learn", False):
+            return
+        psi = obs[self.psi_idx]
+        nxt = self.partition.lookup(psi)
+        if self.cfg.commander.reward == "code":
+            r = cmd["best"]
+        else:  # paper: r_ext of the point of N(s) closest to the task goal
+            gd = self.spec.goal_dim
+            p = self.partition
+            gap = np.maximum(np.maximum(p.lowers[nxt, :gd] - self.task_goal, self.task_goal - p.uppers[nxt, :gd]), 0)
+            r = -float(np.linalg.norm(gap))
+        self.commander.update(cmd["start"], cmd["gbox"], cmd["target"], r, nxt, False)
+        self.commander.decay_epsilon()
+        if cmd["n"] == self.k:
+            j = cmd["target"]
+            self.store.add(cmd["psi"], self.partition.lowers[j], self.partition.uppers[j], psi,
+                           int(self.partition.uids[j]), cmd["start"])
+
+    def end_episode(self, final_obs, learn: bool = True) -> dict:
+        stats = {"ctrl_dist": float(np.mean(self.ctrl_dist)) if self.ctrl_dist else float("nan")}
+        if self.use_tutor and self.tut is not None and self.tut["n"] == self.l:
+            self._close_tutor(final_obs)
+        if self.use_commander:
+            t0 = time.perf_counter()
+            self._close_commander(final_obs)
+            self.timers["commander"] += time.perf_counter() - t0
+            if learn:
+                stats.update(self._refine())
+        self.tut = self.cmd = None
+        return stats
+
+    # ----------------------------------------------------------------------------- refinement
+    def _refine(self) -> dict:
+        """Train F_k on the visited pairs with enough data, record their errors, and refine on
+        the stable ones (paper Algorithm 1, lines after the episode)."""
+        t0 = time.perf_counter()
+        fmc, p = self.cfg.forward_model, self.partition
+        pairs = list(dict.fromkeys(self.edges))  # visited, in order, without repeats
+        ready = []
+        for i, j in pairs:
+            rows = self.store.rows(i, int(p.uids[j]))
+            if len(rows) >= fmc.min_pair_steps:
+                ready.append((i, j, self.store.recent(rows, fmc.max_samples_per_pair)))
+        if not ready:
+            return {}
+        rows = np.concatenate([r for *_, r in ready])
+        st = self.store
+        x = np.concatenate([st.psi[rows], st.target[rows]], 1)
+        self.fm.train(x, st.psi_next[rows])
+        stable = []
+        for i, j, r in ready:
+            key = (int(p.uids[i]), int(p.uids[j]))
+            self.fm.record_error(key, self.fm.error(np.concatenate([st.psi[r], st.target[r]], 1), st.psi_next[r]))
+            if self.fm.is_stable(key):
+                stable.append((i, j))
+        t1 = time.perf_counter()
+        self.timers["forward_model"] += t1 - t0
+        results = refine(self.fm, p, self.commander, self.store, stable, self.cfg.refine) if stable else []
+        self.timers["refine"] += time.perf_counter() - t1
+        n_split = sum(bool(r.children) for r in results)
+        self.refinements += n_split
+        return {"analysed": len(results), "splits": n_split}
+
+    # ----------------------------------------------------------------------------- state
+    def partition_size(self) -> int:
+        return len(self.partition) if self.use_commander else 0
+
+    def state_dict(self) -> dict:
+        s = {"controller": self.controller.td3.state_dict(), "total_steps": self.total_steps,
+             "rng": self.rng.bit_generator.state, "timers": dict(self.timers), "refinements": self.refinements}
+        if self.use_tutor:
+            s["tutor"] = self.tutor.state_dict()
+        if self.use_commander:
+            s.update(partition=self.partition.state_dict(), commander=self.commander.state_dict(),
+                     store=self.store.state_dict(), fm=self.fm.state_dict())
+        return s
+
+    def load_state_dict(self, s: dict) -> None:
+        self.controller.td3.load_state_dict(s["controller"])
+        self.total_steps, self.refinements = s["total_steps"], s["refinements"]
+        self.rng.bit_generator.state = s["rng"]
+        self.timers.update(s["timers"])
+        if self.use_tutor:
+            self.tutor.load_state_dict(s["tutor"])
+        if self.use_commander:
+            self.partition = Partition.from_state_dict(s["partition"])
+            self.commander.load_state_dict(s["commander"])
+            self.store.load_state_dict(s["store"])
+            self.fm.load_state_dict(s["fm"])

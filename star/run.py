@@ -1,0 +1,116 @@
+"""The run directory: what a run saves, where, and how (every write atomic: tmp + os.replace).
+
+    RUN/config.json          the full config and each value's source
+    RUN/partition.json       {"dim", "names", "low", "high", "boxes": [{"lower", "upper"}, ...]}
+    RUN/forward_model.pt     F_k as a reach.Network file: (psi, G lower, G upper) (3d) -> psi after k (d)
+    RUN/goal_sequences.json  {"episodes": [{"goals", "final_state_psi", "task_goal", "success"}]}
+    RUN/qtable.npy           the Commander's Q[start, goal box, target] (goal axis of size 1 if
+                             the Commander is not goal-conditioned)
+    RUN/visits.npy           how often the Commander targeted each box (Figure 3's colours)
+    RUN/log.csv              one row per evaluation
+    RUN/checkpoint.pt        everything needed to resume (agent, buffers, RNGs, counters)
+Partition indices in goal_sequences.json and qtable.npy follow partition.json's order.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+__all__ = ["atomic_write_bytes", "atomic_write_text", "RunDir", "RunDirError"]
+
+
+class RunDirError(ValueError):
+    pass
+
+
+def atomic_write_bytes(path, data: bytes) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path, text: str) -> None:
+    atomic_write_bytes(path, text.encode())
+
+
+class RunDir:
+    def __init__(self, path):
+        self.path = Path(path)
+
+    def __truediv__(self, name: str) -> Path:
+        return self.path / name
+
+    def write_config(self, cfg) -> None:
+        atomic_write_text(self / "config.json", json.dumps({"config": cfg.to_dict(), "sources": cfg.sources()}, indent=1))
+
+    def read_config(self):
+        from .config import Config
+        p = self / "config.json"
+        if not p.exists():
+            raise RunDirError(f"{self.path}: no config.json; is this a run directory?")
+        try:
+            return Config.from_dict(json.loads(p.read_text())["config"])
+        except (json.JSONDecodeError, KeyError, ValueError) as e:
+            raise RunDirError(f"{p}: unreadable config ({e})") from None
+
+    def save_checkpoint(self, state: dict) -> None:
+        buf = io.BytesIO()
+        torch.save(state, buf)
+        atomic_write_bytes(self / "checkpoint.pt", buf.getvalue())
+
+    def load_checkpoint(self) -> dict:
+        p = self / "checkpoint.pt"
+        if not p.exists():
+            raise RunDirError(f"{self.path}: no checkpoint.pt to resume from")
+        try:
+            return torch.load(p, weights_only=False)
+        except Exception as e:  # a truncated or foreign file
+            raise RunDirError(f"{p}: unreadable checkpoint ({type(e).__name__})") from None
+
+    def save_artifacts(self, agent, goal_sequences: list[dict]) -> None:
+        """The files `verify` audits (those that exist for this algorithm)."""
+        if getattr(agent, "use_commander", False):
+            agent.partition.save(self / "partition.json")
+            agent.fm.to_network().save(self / "forward_model.pt")
+            buf = io.BytesIO()
+            np.save(buf, agent.commander.q)
+            atomic_write_bytes(self / "qtable.npy", buf.getvalue())
+            visits = np.bincount(np.concatenate([e["goals"] for e in goal_sequences] or [np.zeros(0, int)]).astype(int),
+                                 minlength=len(agent.partition))
+            buf = io.BytesIO()
+            np.save(buf, visits)
+            atomic_write_bytes(self / "visits.npy", buf.getvalue())
+        atomic_write_text(self / "goal_sequences.json", json.dumps({"episodes": goal_sequences}))
+
+    def write_log(self, rows: list[dict]) -> None:
+        if not rows:
+            return
+        out = io.StringIO()
+        w = csv.DictWriter(out, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+        atomic_write_text(self / "log.csv", out.getvalue())
+
+    def read_log(self) -> list[dict]:
+        p = self / "log.csv"
+        if not p.exists():
+            raise RunDirError(f"{self.path}: no log.csv")
+        with open(p) as f:
+            return [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]

@@ -1,0 +1,193 @@
+"""The training loop: `Trainer(cfg, out).learn()`; `Trainer.resume(out).learn()` continues.
+
+The loop is the same for every algorithm (`star.algos.Agent`). Evaluation (on the evaluation
+goal, no exploration) and checkpoints happen at episode boundaries, so a checkpoint holds no
+half episode: resuming restores the agent, its buffers, every RNG (torch, numpy, the env's) and
+the counters, and the run continues exactly as if it had not been interrupted.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import envs  # noqa: F401  (registers the environments)
+from .algos import make_agent
+from .config import Config
+from .run import RunDir
+
+__all__ = ["Trainer", "evaluate"]
+
+
+def evaluate(agent, env, episodes: int, seed: int, record: int = 0):
+    """Success rate on the evaluation goal, and the Commander's goal sequences of the first
+    `record` episodes. Uses no RNG of the agent (no exploration)."""
+    successes, seqs, dists = [], [], []
+    for e in range(episodes):
+        obs, info = env.reset(seed=seed + e, options={"goal_mode": "eval"})
+        agent.reset(obs, info)
+        done = False
+        while not done:
+            a = agent.act(obs, explore=False)
+            nxt, r, term, trunc, info = env.step(a)
+            agent.observe(obs, a, r, nxt, info, learn=False)
+            obs, done = nxt, term or trunc
+        agent.end_episode(obs, learn=False)
+        successes.append(bool(info["success"]))
+        dists.append(float(info["distance"]))
+        if e < record:
+            psi = obs[agent.psi_idx]
+            seqs.append({"goals": list(map(int, agent.goal_sequence)), "final_state_psi": psi.tolist(),
+                         "task_goal": np.asarray(info["goal"]).tolist(), "success": bool(info["success"])})
+    return float(np.mean(successes)), float(np.mean(dists)), seqs
+
+
+class Progress:
+    """One line on stderr, at most once a second."""
+
+    def __init__(self, total: int, enabled: bool = True):
+        self.total, self.enabled = total, enabled
+        self.t_last = 0.0
+        self.t0, self.s0 = time.perf_counter(), None
+
+    def __call__(self, step: int, success: float, n_boxes: int, force: bool = False) -> None:
+        now = time.perf_counter()
+        if self.s0 is None:
+            self.s0, self.t0 = step, now
+        if not self.enabled or (now - self.t_last < 1.0 and not force):
+            return
+        self.t_last = now
+        rate = (step - self.s0) / max(now - self.t0, 1e-9)
+        eta = (self.total - step) / rate if rate > 0 else math.inf
+        eta_s = "?" if not math.isfinite(eta) else time.strftime("%H:%M:%S", time.gmtime(eta))
+        succ = "-" if math.isnan(success) else f"{success:.2f}"
+        sys.stderr.write(f"\r{step:>9d}/{self.total} steps  {rate:6.0f} steps/s  ETA {eta_s}  "
+                         f"eval success {succ}  boxes {n_boxes}   ")
+        sys.stderr.flush()
+
+
+class Trainer:
+    def __init__(self, cfg: Config, out, progress: bool = True, tensorboard: bool = True):
+        self.cfg, self.run = cfg, RunDir(out)
+        seed = cfg.run.seed
+        torch.set_num_threads(cfg.run.threads)
+        torch.manual_seed(seed)
+        self.env = gym.make(cfg.run.env_id)
+        self.eval_env = gym.make(cfg.run.env_id, goal_mode="eval")
+        self.agent = make_agent(cfg.run.algo, cfg, self.env)
+        self.step = self.episode = 0
+        self.next_eval, self.next_ckpt = cfg.run.eval_every, cfg.run.checkpoint_every
+        self.rows: list[dict] = []
+        self.last_success = float("nan")
+        self.wall = 0.0   # training seconds before this process (resume)
+        self.obs, info = self.env.reset(seed=seed)
+        self.agent.reset(self.obs, info)
+        self.progress = Progress(cfg.run.steps, progress)
+        self.tb = _tensorboard(self.run.path) if tensorboard else None
+        self.ep_stats: list[float] = []
+
+    # ----------------------------------------------------------------------------- resume
+    @classmethod
+    def resume(cls, out, progress: bool = True, steps: int | None = None) -> "Trainer":
+        run = RunDir(out)
+        cfg = run.read_config()
+        state = run.load_checkpoint()
+        if steps is not None:
+            cfg.run.steps = steps
+        tr = cls(cfg, out, progress)
+        tr.load_state_dict(state)
+        return tr
+
+    def state_dict(self) -> dict:
+        return {"agent": self.agent.state_dict(), "step": self.step, "episode": self.episode,
+                "next_eval": self.next_eval, "next_ckpt": self.next_ckpt, "rows": list(self.rows),
+                "last_success": self.last_success, "wall": self.wall + time.perf_counter() - self._t0,
+                "env_rng": self.env.unwrapped.np_random.bit_generator.state, "torch_rng": torch.get_rng_state(),
+                "obs": self.obs, "task_goal": self.agent.task_goal, "ep_stats": list(self.ep_stats)}
+
+    def load_state_dict(self, s: dict) -> None:
+        self.agent.load_state_dict(s["agent"])
+        self.step, self.episode = s["step"], s["episode"]
+        self.next_eval, self.next_ckpt, self.rows = s["next_eval"], s["next_ckpt"], s["rows"]
+        self.last_success, self.wall = s["last_success"], s["wall"]
+        torch.set_rng_state(s["torch_rng"])
+        # Put the env back at the checkpointed episode start: restore its RNG as it was before
+        # that reset and reset again, which redraws the same start state and task goal.
+        self.env.unwrapped.np_random.bit_generator.state = s["env_rng_before_reset"]
+        self.obs, info = self.env.reset()
+        if not np.allclose(self.obs, s["obs"]):
+            raise RuntimeError("resume: the env did not reproduce the checkpointed episode start")
+        self.agent.reset(self.obs, info)
+        self.ep_stats = s["ep_stats"]
+
+    # ----------------------------------------------------------------------------- loop
+    def learn(self) -> "Trainer":
+        cfg, env, agent = self.cfg, self.env, self.agent
+        self.run.path.mkdir(parents=True, exist_ok=True)
+        self.run.write_config(cfg)
+        self._t0 = time.perf_counter()
+        while self.step < cfg.run.steps:
+            a = agent.act(self.obs, explore=True)
+            nxt, r, term, trunc, info = env.step(a)
+            agent.observe(self.obs, a, r, nxt, info)
+            self.obs = nxt
+            self.step += 1
+            if term or trunc:
+                stats = agent.end_episode(nxt, learn=True)
+                self.ep_stats.append(stats["ctrl_dist"])
+                self.episode += 1
+                if self.step >= self.next_eval or self.step >= cfg.run.steps:
+                    self._evaluate()
+                    self.next_eval += cfg.run.eval_every
+                rng_before = env.unwrapped.np_random.bit_generator.state
+                self.obs, info = env.reset()
+                agent.reset(self.obs, info)
+                if self.step >= self.next_ckpt or self.step >= cfg.run.steps:
+                    self.next_ckpt += cfg.run.checkpoint_every
+                    self._checkpoint(rng_before)
+            self.progress(self.step, self.last_success, agent.partition_size())
+        self.progress(self.step, self.last_success, agent.partition_size(), force=True)
+        if self.progress.enabled:
+            sys.stderr.write("\n")
+        return self
+
+    def _evaluate(self) -> None:
+        cfg, agent = self.cfg, self.agent
+        t0 = time.perf_counter()
+        succ, dist, seqs = evaluate(agent, self.eval_env, cfg.run.eval_episodes, seed=10_000 + cfg.run.seed,
+                                    record=cfg.run.goal_sequence_episodes)
+        self.last_success = succ
+        wall = self.wall + time.perf_counter() - self._t0
+        tm = agent.timers
+        row = {"step": self.step, "episode": self.episode, "wall_s": round(wall, 2), "success": succ,
+               "eval_distance": dist, "ctrl_dist": float(np.mean(self.ep_stats[-10:])) if self.ep_stats else float("nan"),
+               "boxes": agent.partition_size(), "epsilon": getattr(getattr(agent, "commander", None), "epsilon", float("nan")),
+               "refine_s": tm["refine"], "forward_model_s": tm["forward_model"], "commander_s": tm["commander"],
+               "eval_s": time.perf_counter() - t0}
+        self.rows.append(row)
+        self.run.write_log(self.rows)
+        self.run.save_artifacts(agent, seqs)
+        if self.tb is not None:
+            for k, v in row.items():
+                if k != "step":
+                    self.tb.add_scalar(k, v, self.step)
+            self.tb.flush()
+
+    def _checkpoint(self, env_rng_before_reset) -> None:
+        s = self.state_dict()
+        s["env_rng_before_reset"] = env_rng_before_reset
+        self.run.save_checkpoint(s)
+
+
+def _tensorboard(path):
+    """A SummaryWriter if the `tensorboard` package is importable, else None (CSV only)."""
+    try:
+        import tensorboard  # noqa: F401
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(str(path / "tb"))
