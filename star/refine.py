@@ -91,14 +91,12 @@ def split_by_ratio_fallback(network, input_box, target, domain="zonotope", *, ta
     v0 = float(torch.prod(width0))
     done_lo, done_hi, done_v, done_out = [], [], [], []
     tlo, thi = target.lower, target.upper
-    vt = float(torch.prod(thi - tlo))
     for depth in range(max_depth + 1):
         out = reach.bounds(network, reach.Box(lo, hi), domain=domain)
-        ilo, ihi = torch.maximum(out.lower, tlo), torch.minimum(out.upper, thi)
-        vi = torch.prod((ihi - ilo).clamp(min=0), -1)
-        vr = torch.prod(out.upper - out.lower, -1).clamp(min=1e-300)
-        ratio_r = vi / (vr if denominator == "reached" else vt)
-        verdict = np.where(ratio_r.numpy() >= tau1, "reach", np.where((vi / vt).numpy() <= tau2, "no_reach", "unknown"))
+        tb = reach.Box(tlo.expand_as(out.lower), thi.expand_as(out.upper))
+        in_goal = out.inclusion_ratio(tb)  # V(R ∩ G_j) / V(G_j)
+        ratio_r = tb.inclusion_ratio(out) if denominator == "reached" else in_goal  # / V(R)
+        verdict = np.where(ratio_r.numpy() >= tau1, "reach", np.where(in_goal.numpy() <= tau2, "no_reach", "unknown"))
         small = (torch.prod(hi - lo, -1) / 2 < min_volume_ratio * v0).numpy() | (depth == max_depth)
         final = (verdict != "unknown") | small
         for k in np.flatnonzero(final):

@@ -1,0 +1,89 @@
+"""`star plot`: learning curves (mean and spread over seeds) and the paper's Figure 3 view (the
+partition drawn over the maze, each box coloured by how often the Commander targeted it in the
+recorded evaluation episodes)."""
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .run import RunDir, RunDirError  # noqa: E402
+
+__all__ = ["plot_runs", "learning_curves", "figure3"]
+
+
+def learning_curves(runs: list[RunDir], out: Path) -> Path:
+    groups = defaultdict(list)
+    for r in runs:
+        cfg = r.read_config()
+        groups[(cfg.run.env_id, cfg.run.algo)].append(r.read_log())
+    envs_ = sorted({e for e, _ in groups})
+    fig, axes = plt.subplots(1, len(envs_), figsize=(5 * len(envs_), 3.6), squeeze=False)
+    for ax, env in zip(axes[0], envs_):
+        for (e, algo), logs in sorted(groups.items()):
+            if e != env:
+                continue
+            grid = np.unique(np.concatenate([[row["step"] for row in log] for log in logs]))
+            ys = np.stack([np.interp(grid, [r["step"] for r in log], [r["success"] for r in log]) for log in logs])
+            m, s = ys.mean(0), ys.std(0)
+            ax.plot(grid, m, label=f"{algo.upper()} (n={len(logs)})")
+            ax.fill_between(grid, np.clip(m - s, 0, 1), np.clip(m + s, 0, 1), alpha=0.25)
+        ax.set(title=env, xlabel="env steps", ylabel="success (eval goal)", ylim=(-0.02, 1.02))
+        ax.legend(loc="upper left", fontsize=8)
+    fig.tight_layout()
+    path = out / "learning_curves.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def figure3(run: RunDir, out: Path) -> Path | None:
+    import envs
+    p = run / "partition.json"
+    if not p.exists():
+        return None
+    cfg = run.read_config()
+    part = json.loads(p.read_text())
+    visits = np.load(run / "visits.npy") if (run / "visits.npy").exists() else np.zeros(len(part["boxes"]))
+    fig, ax = plt.subplots(figsize=(4.6, 4.2))
+    try:
+        envs.draw_maze(ax, cfg.run.env_id)
+    except Exception:  # drawing is cosmetic; the partition is what matters
+        pass
+    freq = visits / max(visits.sum(), 1)
+    cmap = plt.get_cmap("viridis")
+    for b, f in zip(part["boxes"], freq):
+        (x0, y0), (x1, y1) = b["lower"][:2], b["upper"][:2]
+        ax.add_patch(plt.Rectangle((x0, y0), x1 - x0, y1 - y0, facecolor=cmap(f / max(freq.max(), 1e-9)),
+                                   alpha=0.45 if f > 0 else 0.05, edgecolor="k", lw=0.8))
+    lo, hi = part["low"], part["high"]
+    ax.set(xlim=(lo[0] - 1, hi[0] + 1), ylim=(lo[1] - 1, hi[1] + 1), aspect="equal",
+           title=f"{cfg.run.env_id} {cfg.run.algo.upper()}: {len(part['boxes'])} boxes")
+    sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0, freq.max() if freq.max() > 0 else 1))
+    fig.colorbar(sm, ax=ax, label="Commander visit frequency")
+    fig.tight_layout()
+    path = out / f"figure3_{run.path.name}.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_runs(paths, out=None) -> list[Path]:
+    runs = [RunDir(p) for p in paths]
+    for r in runs:
+        if not (r / "log.csv").exists():
+            raise RunDirError(f"{r.path}: no log.csv; is this a run directory with at least one evaluation?")
+    out = Path(out) if out else runs[0].path
+    out.mkdir(parents=True, exist_ok=True)
+    files = [learning_curves(runs, out)]
+    for r in runs:
+        f = figure3(r, out)
+        if f:
+            files.append(f)
+    return files

@@ -1,0 +1,66 @@
+"""Refinement on a hand-built forward model whose right split is known.
+
+F(x, y) = (15 - 10 relu(x - 4), y / 2 + 2): from G_i = [0, 8] x [0, 8], targeting G_j = [10, 20] x [0, 8],
+states with x <= 4 land at x' = 15 (inside G_j), states with x >= 4.5 land at x' <= 10 (outside).
+The split must separate them: "reach" leaves within x <= 4.5, "no_reach" leaves within x >= 4.5.
+"""
+import numpy as np
+import pytest
+import torch
+
+import reach
+from star.commander import Commander
+from star.config import CommanderConfig, RefineConfig
+from star.forward_model import TransitionStore
+from star.partition import Partition
+from star.refine import analyse_pair, refine
+
+
+class HandBuiltModel:
+    def network_for_target(self, lo, hi):
+        W1 = torch.zeros(32, 2, dtype=torch.float64); b1 = torch.zeros(32, dtype=torch.float64)
+        W1[0, 0], b1[0] = 1.0, -4.0                       # h0 = relu(x - 4)
+        W1[1, 1] = 1.0                                    # h1 = relu(y) = y on [0, 8]
+        W2 = torch.eye(32, dtype=torch.float64)           # relu(h) = h
+        W3 = torch.zeros(2, 32, dtype=torch.float64); b3 = torch.tensor([15.0, 2.0], dtype=torch.float64)
+        W3[0, 0], W3[1, 1] = -10.0, 0.5
+        return reach.Network.from_layers([(W1, b1), (W2, torch.zeros(32, dtype=torch.float64)), (W3, b3)])
+
+
+def _setup():
+    p = Partition([0, 0], [20, 8], [[0, 0], [8, 0], [10, 0]], [[8, 8], [10, 8], [20, 8]])
+    p.check()
+    return p
+
+
+@pytest.mark.parametrize("domain", ["interval", "zonotope", "deeppoly"])
+def test_refinement_finds_the_known_split(domain):
+    p = _setup()
+    cmd = Commander(len(p), CommanderConfig(goal_conditioned=False))
+    cmd.q[:] = np.arange(9.0).reshape(3, 1, 3)
+    store = TransitionStore(16, 2)
+    cfg = RefineConfig(domain=domain, min_volume_ratio=0.01, max_depth=8)
+    results = refine(HandBuiltModel(), p, cmd, store, [(0, 2)], cfg)
+    p.check()
+    (r,) = results
+    assert r.split and len(p) == 3 + len(r.children) - 1
+    for c, v in zip(r.children, r.verdicts):
+        if v == "reach":
+            assert p.uppers[c, 0] <= 4.5 + 1e-9
+        elif v == "no_reach":
+            assert p.lowers[c, 0] >= 4.5 - 1e-9
+    reach_vol = sum(np.prod(p.uppers[c] - p.lowers[c]) for c, v in zip(r.children, r.verdicts) if v == "reach")
+    assert reach_vol >= 4 * 8 - 1e-9  # all of [0, 4] x [0, 8] is found reaching
+    # the Q-table grew with the partition and the reaching children got the best value toward G_j
+    assert cmd.q.shape == (len(p), 1, len(p))
+    best = max(cmd.q[c, 0, 2] for c in r.children)
+    assert all(cmd.q[c, 0, 2] == best for c, v in zip(r.children, r.verdicts) if v == "reach")
+
+
+def test_a_pair_that_reaches_everywhere_is_not_split():
+    p = Partition([0, 0], [20, 8], [[0, 0], [4, 0], [10, 0]], [[4, 8], [10, 8], [20, 8]])
+    cmd = Commander(len(p), CommanderConfig())
+    r = analyse_pair(HandBuiltModel(), p, 0, 2, RefineConfig())
+    assert not r.split and set(r.verdicts) == {"reach"}
+    refine(HandBuiltModel(), p, cmd, TransitionStore(4, 2), [(0, 2)], RefineConfig())
+    assert len(p) == 3 and cmd.reachable[0, 2]
