@@ -123,11 +123,11 @@ class HierarchicalAgent:
             return np.concatenate([self.partition.lowers[j], self.partition.uppers[j]])
         return np.asarray(self.task_goal, dtype=float)
 
-    def tutor_reward(self, next_obs) -> float:
+    def tutor_reward(self, tut: dict, next_obs) -> float:
         if self.tutor_context == "box":
             c = self.partition.centers()[self.cmd["target"]]
             return -float(np.linalg.norm(next_obs[self.psi_idx] - c)) * self.cfg.tutor.reward_scale
-        return self.tut["rext"] * self.cfg.tutor.reward_scale
+        return tut["rext"] * self.cfg.tutor.reward_scale
 
     def observe(self, obs, action, reward, next_obs, info, learn: bool = True) -> None:
         self.task_goal = np.asarray(info["goal"], dtype=float)
@@ -159,7 +159,7 @@ class HierarchicalAgent:
         tut, self.tut = self.tut, None
         if tut is None or not getattr(self, "_learn", False) or tut["n"] < self.l:
             return
-        r = self.tutor_reward(obs)
+        r = self.tutor_reward(tut, obs)
         self.tutor.observe(tut["obs"], tut["ctx"], tut["delta"], r, obs, tut["ctx"], tut["seq_obs"], tut["seq_act"])
 
     def _close_commander(self, obs) -> None:

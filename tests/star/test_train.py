@@ -1,0 +1,113 @@
+"""Short runs on PointMaze-v0 (small networks, tiny budgets)."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import gymnasium as gym
+import envs  # noqa: F401
+import reach
+from star.cli import main
+from star.config import Config
+from star.train import Trainer
+
+SMALL = {"controller.hidden": (32, 32), "tutor.hidden": (32, 32), "controller.batch_size": 64,
+         "tutor.batch_size": 32, "run.eval_every": 500, "run.eval_episodes": 1, "run.start_steps": 300,
+         "run.checkpoint_every": 500, "forward_model.min_pair_steps": 2, "forward_model.stability_window": 2,
+         "forward_model.stability_sigma": 1e9}
+
+
+def _cfg(algo="star", steps=1000, **extra):
+    return Config.for_env("PointMaze-v0", algo).override({**SMALL, "run.steps": steps, **extra})
+
+
+def _controller_distance(controller, n=40, horizon=10, random=False, seed=0):
+    """Mean final distance to relative subgoals within 5 units after `horizon` steps."""
+    env = gym.make("PointMaze-v0")
+    rng = np.random.default_rng(seed)
+    out = []
+    for e in range(n):
+        obs, _ = env.reset(seed=seed + e)
+        g = obs[:2] + rng.uniform(-5, 5, 2)
+        for _ in range(horizon):
+            a = rng.uniform(-1, 1, 2) if random else controller.act(obs, g, explore=False)
+            obs, *_ = env.step(a)
+        out.append(np.linalg.norm(obs[:2] - g))
+    return float(np.mean(out))
+
+
+def test_short_training_improves_the_controller_over_random(tmp_path):
+    cfg = _cfg(steps=4000, **{"controller.hidden": (64, 64), "controller.batch_size": 128})
+    tr = Trainer(cfg, tmp_path / "run", progress=False).learn()
+    trained = _controller_distance(tr.agent.controller)
+    random = _controller_distance(tr.agent.controller, random=True)
+    assert trained < 0.6 * random, (trained, random)
+
+
+def test_run_directory_holds_what_verify_audits(tmp_path):
+    out = tmp_path / "run"
+    tr = Trainer(_cfg(steps=1000), out, progress=False).learn()
+    for f in ("config.json", "partition.json", "forward_model.pt", "goal_sequences.json", "qtable.npy",
+              "log.csv", "checkpoint.pt"):
+        assert (out / f).exists(), f
+    part = json.loads((out / "partition.json").read_text())
+    d = part["dim"]
+    net = reach.Network.load(out / "forward_model.pt")
+    assert (net.input_dim, net.output_dim) == (3 * d, d)
+    x = torch.randn(5, 3 * d, dtype=torch.float64)
+    ref = tr.agent.fm.predict(x[:, :d].numpy(), x[:, d:2 * d].numpy(), x[:, 2 * d:].numpy())
+    assert np.allclose(net(x).numpy(), ref, atol=1e-4)
+    seqs = json.loads((out / "goal_sequences.json").read_text())["episodes"]
+    assert seqs and all(0 <= g < len(part["boxes"]) for e in seqs for g in e["goals"])
+    q = np.load(out / "qtable.npy")
+    assert q.shape[0] == q.shape[2] == len(part["boxes"])
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["sources"]["refine.tau1"] == "paper Table 3"
+
+
+def test_resume_continues_steps_and_buffers(tmp_path):
+    full = Trainer(_cfg(steps=1500), tmp_path / "full", progress=False).learn()
+    Trainer(_cfg(steps=1000), tmp_path / "cut", progress=False).learn()  # "killed" after 1000 steps
+    resumed = Trainer.resume(tmp_path / "cut", progress=False, steps=1500)
+    assert resumed.step == 1000
+    resumed.learn()
+    assert resumed.step == full.step == 1500
+    for a, b in ((full.agent.controller.td3.buffer, resumed.agent.controller.td3.buffer),
+                 (full.agent.tutor.td3.buffer, resumed.agent.tutor.td3.buffer)):
+        assert a.size == b.size
+        for k in a.data:
+            assert torch.equal(a.data[k][: a.size], b.data[k][: b.size]), k
+    assert np.array_equal(full.agent.commander.q, resumed.agent.commander.q)
+    assert [r["step"] for r in resumed.rows] == [r["step"] for r in full.rows]
+
+
+@pytest.mark.parametrize("algo", ["gara", "hiro", "hrac"])
+def test_baselines_run(tmp_path, algo):
+    tr = Trainer(_cfg(algo, steps=1000, **{"hrac.train_every": 400}), tmp_path / algo, progress=False).learn()
+    assert tr.step == 1000 and tr.rows
+
+
+def test_cli_errors_are_one_line_with_exit_codes(tmp_path, capsys):
+    assert main(["train", "--env", "Nope-v0", "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unknown environment" in err[0]
+    assert main(["train", "--env", "PointMaze-v0", "--set", "commander.nope=1"]) == 2
+    bad = tmp_path / "bad.toml"
+    bad.write_text("this is = = not toml")
+    assert main(["train", "--env", "PointMaze-v0", "--config", str(bad)]) == 3
+    assert main(["eval", str(tmp_path / "missing")]) == 3
+    with pytest.raises(SystemExit) as e:
+        main(["train", "--algo", "nope"])
+    assert e.value.code == 2
+
+
+def test_config_from_file_and_overrides(tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_text('[commander]\nlr = 0.5\n[refine]\ndomain = "interval"\n')
+    cfg = Config.from_file(f, env_id="AntFall-v0")
+    assert cfg.commander.lr == 0.5 and cfg.refine.domain == "interval"
+    assert cfg.forward_model.min_pair_steps == 10_000  # Ant Fall's paper value is kept
+    assert cfg.sources()["commander.lr"] == "user override"
+    assert Config.for_env("AntFall-v0").sources()["commander.lr"] == "paper App. C.1"
+    assert cfg.override({"run.steps": "5e6"}).run.steps == 5_000_000
