@@ -281,6 +281,7 @@ _POINT = {
     "run.eval_every": (5000, _POINT_SRC),
     "run.start_steps": (2000, _POINT_SRC),
     "forward_model.min_pair_steps": (50, _POINT_SRC),
+    "forward_model.stability_sigma": (25.0, _POINT_SRC + "; RMS error under the success radius 5"),
     "forward_model.epochs": (3, _POINT_SRC),
     "commander.epsilon_decay": (0.995, _POINT_SRC),
     "commander.lr": (0.1, _POINT_SRC),

@@ -43,9 +43,12 @@ def analyse_pair(fm, partition, i: int, j: int, cfg: RefineConfig) -> PairResult
     net = fm.network_for_target(partition.lowers[j], partition.uppers[j])
     box = reach.Box(torch.as_tensor(partition.lowers[i]), torch.as_tensor(partition.uppers[i]))
     target = reach.Box(torch.as_tensor(partition.lowers[j]), torch.as_tensor(partition.uppers[j]))
-    fn = getattr(reach, "split_by_ratio", None) or split_by_ratio_fallback
-    res = fn(net, box, target, cfg.domain, tau1=cfg.tau1, tau2=cfg.tau2,
-             min_volume_ratio=cfg.min_volume_ratio, max_depth=cfg.max_depth, split=cfg.split)
+    kw = dict(tau1=cfg.tau1, tau2=cfg.tau2, min_volume_ratio=cfg.min_volume_ratio, max_depth=cfg.max_depth,
+              split=cfg.split)
+    if cfg.ratio_denominator == "goal":  # the paper's text: tau1 over V(G_j); reach implements the code's V(R)
+        res = split_by_ratio_goal_denominator(net, box, target, cfg.domain, **kw)
+    else:
+        res = reach.split_by_ratio(net, box, target, cfg.domain, **kw)
     leaves = res.leaves
     return PairResult(i, j, leaves.lower.reshape(-1, partition.dim).numpy().astype(np.float64),
                       leaves.upper.reshape(-1, partition.dim).numpy().astype(np.float64), list(res.verdicts))
@@ -71,7 +74,7 @@ def refine(fm, partition, commander, store, pairs, cfg: RefineConfig) -> list[Pa
     return results
 
 
-# --------------------------------------------------------------------------------- fallback
+# --------------------------------------------------------------------------------- paper variant
 @dataclass
 class _Ratio:
     leaves: "reach.Box"
@@ -80,12 +83,12 @@ class _Ratio:
     stats: dict
 
 
-def split_by_ratio_fallback(network, input_box, target, domain="zonotope", *, tau1=0.7, tau2=0.01,
-                            min_volume_ratio=0.05, max_depth=10, split="smear", denominator="reached",
-                            **_):
-    """Used only while `reach.split_by_ratio` (branch `bab`) is not merged: the same ratio test,
-    breadth first, one batched `reach.bounds` call per depth; splits at the midpoint of the
-    widest edge relative to the input box (no smear). Same result type."""
+def split_by_ratio_goal_denominator(network, input_box, target, domain="zonotope", *, tau1=0.7, tau2=0.01,
+                                    min_volume_ratio=0.05, max_depth=10, split="smear", denominator="goal", **_):
+    """`refine.ratio_denominator = "goal"` only: the ratio test with tau1 over V(G_j), as the
+    paper's appendix writes it, which `reach.split_by_ratio` does not offer. Breadth first, one
+    batched `reach.bounds` call per depth; splits at the midpoint of the widest edge relative to
+    the input box (no smear). Same result type as `reach.split_by_ratio`."""
     lo, hi = input_box.lower.reshape(1, -1), input_box.upper.reshape(1, -1)
     width0 = (hi - lo)[0]
     v0 = float(torch.prod(width0))

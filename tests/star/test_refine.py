@@ -33,7 +33,7 @@ def _setup():
     return p
 
 
-@pytest.mark.parametrize("domain", ["interval", "zonotope", "deeppoly"])
+@pytest.mark.parametrize("domain", ["interval", "zonotope", "deeppoly", "lp"])
 def test_refinement_finds_the_known_split(domain):
     p = _setup()
     cmd = Commander(len(p), CommanderConfig(goal_conditioned=False))
@@ -64,3 +64,4 @@ def test_a_pair_that_reaches_everywhere_is_not_split():
     assert not r.split and set(r.verdicts) == {"reach"}
     refine(HandBuiltModel(), p, cmd, TransitionStore(4, 2), [(0, 2)], RefineConfig())
     assert len(p) == 3 and cmd.reachable[0, 2]
+
