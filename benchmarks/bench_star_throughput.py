@@ -1,0 +1,70 @@
+"""Env steps/s of STAR, GARA, HIRO and HRAC on AntMaze-v0 with the paper's network sizes, and
+where the time goes (refinement, Commander, forward model; a cProfile of STAR).
+
+    python3 benchmarks/bench_star_throughput.py --steps 20000 [--algos star,hiro] [--out DIR]
+
+Each algorithm runs in this process one after the other (1 torch thread), evaluation off, with
+the paper's per-env config. The machine is shared: figures are noisy.
+"""
+from __future__ import annotations
+
+import argparse
+import cProfile
+import io
+import json
+import pstats
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from star.config import Config  # noqa: E402
+from star.train import Trainer  # noqa: E402
+
+
+def run(algo: str, env: str, steps: int, profile: bool):
+    cfg = Config.for_env(env, algo).override({"run.steps": steps, "run.eval_every": 10**9,
+                                              "run.checkpoint_every": 10**9})
+    with tempfile.TemporaryDirectory() as d:
+        tr = Trainer(cfg, d, progress=False)
+        prof = cProfile.Profile() if profile else None
+        t0 = time.perf_counter()
+        if prof:
+            prof.enable()
+        tr.learn()
+        if prof:
+            prof.disable()
+        wall = time.perf_counter() - t0
+    tm = tr.agent.timers
+    out = {"algo": algo, "env": env, "steps": steps, "wall_s": round(wall, 1), "steps_per_s": round(steps / wall, 1),
+           **{f"{k}_share": round(v / wall, 4) for k, v in tm.items()}, "boxes": tr.agent.partition_size()}
+    if prof:
+        s = io.StringIO()
+        pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(14)
+        out["profile"] = s.getvalue()
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--steps", type=int, default=20_000)
+    ap.add_argument("--env", default="AntMaze-v0")
+    ap.add_argument("--algos", default="star,gara,hiro,hrac")
+    ap.add_argument("--profile", action="store_true", help="cProfile the STAR run")
+    ap.add_argument("--out", default="benchmarks/results")
+    a = ap.parse_args()
+    res = []
+    for algo in a.algos.split(","):
+        r = run(algo, a.env, a.steps, a.profile and algo == "star")
+        res.append(r)
+        print(json.dumps({k: v for k, v in r.items() if k != "profile"}), flush=True)
+        if "profile" in r:
+            print(r["profile"], flush=True)
+    Path(a.out).mkdir(parents=True, exist_ok=True)
+    (Path(a.out) / f"throughput_{a.env}.json").write_text(json.dumps(res, indent=1))
+
+
+if __name__ == "__main__":
+    main()
