@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-__all__ = ["TD3Config", "CommanderConfig", "ForwardModelConfig", "RefineConfig", "HRACConfig",
+__all__ = ["TD3Config", "TutorConfig", "CommanderConfig", "ForwardModelConfig", "RefineConfig", "HRACConfig",
            "RunConfig", "Config", "SOURCES", "ConfigError"]
 
 
@@ -44,6 +44,14 @@ class TD3Config:
     critic_loss: str = "mse"      # "mse" (TD3 paper) | "huber" (reference code)
     critic_weight_decay: float = 0.0  # reference code 1e-4
     updates_per_step: float = 1.0  # gradient updates per call of the level (Tutor: per decision)
+    bf16: bool = False            # bfloat16 autocast for the update's matrix products (ours; AMX CPUs)
+
+
+@dataclass
+class TutorConfig(TD3Config):
+    correction: bool = True           # HIRO's off-policy correction of sampled subgoals
+    correction_samples: int = 8       # candidates = original + achieved + this many around the latter
+    correction_dtype: str = "bfloat16"  # the candidates' scoring pass only ("float32" for exact)
 
 
 @dataclass
@@ -120,7 +128,7 @@ class RunConfig:
 class Config:
     run: RunConfig = field(default_factory=RunConfig)
     controller: TD3Config = field(default_factory=lambda: TD3Config(gamma=0.95))
-    tutor: TD3Config = field(default_factory=lambda: TD3Config(reward_scale=0.1))
+    tutor: TutorConfig = field(default_factory=lambda: TutorConfig(reward_scale=0.1))
     commander: CommanderConfig = field(default_factory=CommanderConfig)
     forward_model: ForwardModelConfig = field(default_factory=ForwardModelConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
@@ -268,6 +276,7 @@ SOURCES: dict[str, str] = {
     "refine.ratio_denominator": "reference code (paper App. D writes V(G_j))",
     **{f"hrac.{k}": "reference code (HRAC)" for k in ("hidden", "embedding_dim", "lr", "margin_pos",
                                                      "margin_neg", "goal_loss_coeff", "adjacency_steps")},
+    "tutor.correction": "paper App. B (HIRO)", "tutor.correction_samples": "reference code (HIRO)",
     "run.steps": "paper Fig. 2 (5M)", "run.eval_every": "reference code",
     "run.eval_episodes": "reference code",
 }

@@ -56,11 +56,12 @@ def analyse_pair(fm, partition, i: int, j: int, cfg: RefineConfig) -> PairResult
 
 def refine(fm, partition, commander, store, pairs, cfg: RefineConfig) -> list[PairResult]:
     """Analyse `pairs` [(i, j)] (visited and stable) and split the partition where the analysis
-    says so, keeping the Commander's Q-table and the transition store in step. Pairs whose start
-    box was already split in this round are skipped (their indices now name other sets)."""
+    says so, keeping the Commander's Q-table and the transition store in step. Pairs whose boxes
+    were already split in this round are skipped (their indices now name other sets). A self
+    pair (G_i, G_i) is analysed like any other: it separates the states that stay in G_i."""
     results, touched = [], set()
     for i, j in pairs:
-        if i in touched or j in touched or i == j:
+        if i in touched or j in touched:
             continue
         r = analyse_pair(fm, partition, i, j, cfg)
         if r.split and len(partition) + len(r.verdicts) - 1 <= cfg.max_boxes:

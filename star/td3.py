@@ -175,6 +175,10 @@ class TD3:
                 return
             batch = self.buffer.sample()
         b = batch
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.cfg.bf16):
+            self._update(b)
+
+    def _update(self, b) -> None:
         x, a, r, x2, done = b["x"], b["a"], b["r"], b["x2"], b["done"]
         cfg = self.cfg
         with torch.no_grad():
@@ -182,12 +186,12 @@ class TD3:
             a2 = self.actor_target(x2) + self._noise
             a2 = torch.maximum(torch.minimum(a2, self.max_action), -self.max_action)
             self._x2a[:, : self.n_in] = x2
-            self._x2a[:, self.n_in:] = a2
-            q_next = self.critic_target(self._x2a).amin(dim=0)  # (B, 1)
+            self._x2a[:, self.n_in:] = a2.float()
+            q_next = self.critic_target(self._x2a).amin(dim=0).float()  # (B, 1)
             y = r + cfg.gamma * (1.0 - done) * q_next
         self._xa[:, : self.n_in] = x
         self._xa[:, self.n_in:] = a
-        q = self.critic(self._xa)  # (2, B, 1)
+        q = self.critic(self._xa).float()  # (2, B, 1)
         y2 = y.unsqueeze(0).expand_as(q)
         loss = F.smooth_l1_loss(q, y2) if cfg.critic_loss == "huber" else F.mse_loss(q, y2)
         loss = loss * 2.0  # the sum of the two heads' mean losses, as in TD3
@@ -207,7 +211,7 @@ class TD3:
     def update_actor(self, x: torch.Tensor, extra_loss=None) -> None:
         pi = self.actor(x)
         q1 = self.critic(torch.cat([x, pi], dim=1), heads=1)
-        loss = -q1.mean()
+        loss = -q1.float().mean()
         if extra_loss is not None:
             loss = loss + extra_loss(x, pi)
         grads = torch.autograd.grad(loss, self.actor_params)

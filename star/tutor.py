@@ -15,7 +15,6 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .config import TD3Config
 from .td3 import TD3, ReplayBuffer
 
 __all__ = ["Tutor", "off_policy_correction"]
@@ -47,12 +46,13 @@ def off_policy_correction(policy, psi_idx, obs, next_obs, goal, seq_obs, seq_act
 
 class Tutor:
     def __init__(self, obs_dim: int, ctx_dim: int, psi_idx, subgoal_scale, l: int, ctrl_act_dim: int,
-                 cfg: TD3Config, correction: bool = True, n_samples: int = 8, seed: int = 0):
+                 cfg, seed: int = 0):
         self.obs_dim, self.ctx_dim, self.l, self.cfg = obs_dim, ctx_dim, l, cfg
         self.psi_idx = np.asarray(psi_idx)
         self.d = len(psi_idx)
         self.scale = torch.as_tensor(subgoal_scale, dtype=torch.float32)
-        self.correction, self.n_samples = correction, n_samples
+        self.correction, self.n_samples = cfg.correction, cfg.correction_samples
+        self.score_dtype = getattr(torch, cfg.correction_dtype)
         self.td3 = TD3(obs_dim + ctx_dim, self.d, self.scale, cfg, seed)
         self.td3.buffer = ReplayBuffer(cfg.buffer_size, {
             "x": obs_dim + ctx_dim, "a": self.d, "r": 1, "x2": obs_dim + ctx_dim, "done": 1,
@@ -85,10 +85,21 @@ class Tutor:
             if self.correction:
                 B = b["x"].shape[0]
                 b["a"].copy_(off_policy_correction(
-                    controller.policy_batch, torch.as_tensor(self.psi_idx), b["x"][:, : self.obs_dim],
+                    self._scorer(controller), torch.as_tensor(self.psi_idx), b["x"][:, : self.obs_dim],
                     b["x2"][:, : self.obs_dim], b["a"], b["seq_obs"].view(B, self.l, self.obs_dim),
                     b["seq_act"].view(B, self.l, self.ctrl_act_dim), self.scale, self.n_samples, self.gen))
             self.td3.update(b)
+
+    def _scorer(self, controller):
+        """The Controller's policy for scoring candidates; in bfloat16 autocast by default (on CPUs
+        with AMX the pass is ~3x faster; it only ranks candidates, it trains nothing)."""
+        if self.score_dtype == torch.float32:
+            return controller.policy_batch
+
+        def policy(x):
+            with torch.autocast("cpu", dtype=self.score_dtype):
+                return controller.policy_batch(x).float()
+        return policy
 
     def state_dict(self) -> dict:
         return {"td3": self.td3.state_dict(), "gen": self.gen.get_state()}
