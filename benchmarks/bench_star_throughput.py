@@ -4,13 +4,15 @@ where the time goes (refinement, Commander, forward model; a cProfile of STAR).
     python3 benchmarks/bench_star_throughput.py --steps 20000 [--algos star,hiro] [--out DIR]
 
 Each algorithm runs in this process one after the other (1 torch thread), evaluation off, with
-the paper's per-env config. The machine is shared: figures are noisy.
+the paper's per-env config. The machine is shared: figures are noisy, so CPU seconds of this
+process are reported beside wall time (steps per CPU-second is what a quiet core would give).
 """
 from __future__ import annotations
 
 import argparse
 import cProfile
 import io
+import os
 import json
 import pstats
 import sys
@@ -30,15 +32,18 @@ def run(algo: str, env: str, steps: int, profile: bool):
     with tempfile.TemporaryDirectory() as d:
         tr = Trainer(cfg, d, progress=False)
         prof = cProfile.Profile() if profile else None
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         if prof:
             prof.enable()
         tr.learn()
         if prof:
             prof.disable()
         wall = time.perf_counter() - t0
+        cpu = time.process_time() - c0
     tm = tr.agent.timers
     out = {"algo": algo, "env": env, "steps": steps, "wall_s": round(wall, 1), "steps_per_s": round(steps / wall, 1),
+           "cpu_s": round(cpu, 1), "steps_per_cpu_s": round(steps / cpu, 1),
+           "load_avg_1min": round(os.getloadavg()[0], 2),
            **{f"{k}_share": round(v / wall, 4) for k, v in tm.items()}, "boxes": tr.agent.partition_size()}
     if prof:
         s = io.StringIO()
