@@ -26,9 +26,9 @@ from star.config import Config  # noqa: E402
 from star.train import Trainer  # noqa: E402
 
 
-def run(algo: str, env: str, steps: int, profile: bool):
+def run(algo: str, env: str, steps: int, profile: bool, threads: int = 1):
     cfg = Config.for_env(env, algo).override({"run.steps": steps, "run.eval_every": 10**9,
-                                              "run.checkpoint_every": 10**9})
+                                              "run.checkpoint_every": 10**9, "run.threads": threads})
     with tempfile.TemporaryDirectory() as d:
         tr = Trainer(cfg, d, progress=False)
         prof = cProfile.Profile() if profile else None
@@ -41,7 +41,7 @@ def run(algo: str, env: str, steps: int, profile: bool):
         wall = time.perf_counter() - t0
         cpu = time.process_time() - c0
     tm = tr.agent.timers
-    out = {"algo": algo, "env": env, "steps": steps, "wall_s": round(wall, 1), "steps_per_s": round(steps / wall, 1),
+    out = {"algo": algo, "env": env, "steps": steps, "threads": threads, "wall_s": round(wall, 1), "steps_per_s": round(steps / wall, 1),
            "cpu_s": round(cpu, 1), "steps_per_cpu_s": round(steps / cpu, 1),
            "load_avg_1min": round(os.getloadavg()[0], 2),
            **{f"{k}_share": round(v / wall, 4) for k, v in tm.items()}, "boxes": tr.agent.partition_size()}
@@ -59,16 +59,18 @@ def main():
     ap.add_argument("--algos", default="star,gara,hiro,hrac")
     ap.add_argument("--profile", action="store_true", help="cProfile the STAR run")
     ap.add_argument("--out", default="benchmarks/results")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--tag", default="")
     a = ap.parse_args()
     res = []
     for algo in a.algos.split(","):
-        r = run(algo, a.env, a.steps, a.profile and algo == "star")
+        r = run(algo, a.env, a.steps, a.profile and algo == "star", a.threads)
         res.append(r)
         print(json.dumps({k: v for k, v in r.items() if k != "profile"}), flush=True)
         if "profile" in r:
             print(r["profile"], flush=True)
     Path(a.out).mkdir(parents=True, exist_ok=True)
-    (Path(a.out) / f"throughput_{a.env}.json").write_text(json.dumps(res, indent=1))
+    (Path(a.out) / f"throughput_{a.env}{a.tag}.json").write_text(json.dumps(res, indent=1))
 
 
 if __name__ == "__main__":
