@@ -23,7 +23,7 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="cmd", required=True)
     t = sub.add_parser("train", help="train an agent; writes a run directory")
     t.add_argument("--env", default="AntMaze-v0")
-    t.add_argument("--algo", default="star", choices=["star", "gara", "hiro", "hrac"])
+    t.add_argument("--algo", default="star", choices=["star", "gara", "hiro", "hrac", "lesson"])
     t.add_argument("--domain", default=None, help="reach domain of the refinement (interval, zonotope, deeppoly, ...)")
     t.add_argument("--steps", default=None, help="env steps (5e6 is fine)")
     t.add_argument("--seed", type=int, default=None)

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["TD3Config", "CommanderConfig", "ForwardModelConfig", "RefineConfig", "HRACConfig",
-           "RunConfig", "Config", "SOURCES", "ConfigError"]
+           "SACConfig", "LessonConfig", "RunConfig", "Config", "SOURCES", "ConfigError"]
 
 
 class ConfigError(ValueError):
@@ -101,6 +101,39 @@ class HRACConfig:
 
 
 @dataclass
+class SACConfig:
+    """One SAC level of LESSON (star.sac)."""
+    hidden: tuple[int, ...] = (256, 256)
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    alpha: float = 0.2                # temperature; fixed unless learn_alpha
+    learn_alpha: bool = False         # True: tune alpha toward entropy -target_entropy_scale * n_act
+    alpha_lr: float = 3e-4
+    target_entropy_scale: float = 1.0
+    buffer_size: int = 200_000
+    batch_size: int = 128
+    tau: float = 0.005
+    gamma: float = 0.99
+    reward_scale: float = 1.0
+    updates_per_step: float = 1.0     # gradient updates per call of the level (high: per decision)
+
+
+@dataclass
+class LessonConfig:
+    """LESSON's representation phi and the latent subgoals (star.algos.lesson)."""
+    c: int = 50                       # high-level period, and the hinge's step gap
+    latent_dim: int = 2
+    subgoal_bound: float = 20.0       # latent subgoals in [-bound, bound]^latent_dim (absolute)
+    low_reward_scale: float = 0.1     # low-level reward -scale * ||g - phi(s')||
+    phi_hidden: tuple[int, ...] = (100, 100)  # 3 linear layers: 100, 100, latent_dim
+    phi_lr: float = 1e-4
+    phi_batch_size: int = 100
+    phi_warmup: int = 10_000          # env steps before phi is trained (then every step)
+    phi_margin: float = 1.0           # hinge: max(0, margin - ||phi(s_t) - phi(s_t+c)||^2)
+    phi_buffer_size: int = 200_000    # stored states (per step, with each episode's last state)
+
+
+@dataclass
 class RunConfig:
     env_id: str = "AntMaze-v0"
     algo: str = "star"
@@ -125,6 +158,9 @@ class Config:
     forward_model: ForwardModelConfig = field(default_factory=ForwardModelConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
     hrac: HRACConfig = field(default_factory=HRACConfig)
+    lesson: LessonConfig = field(default_factory=LessonConfig)
+    lesson_low: SACConfig = field(default_factory=SACConfig)
+    lesson_high: SACConfig = field(default_factory=lambda: SACConfig(reward_scale=0.1))
 
     # ----------------------------------------------------------------------------- building
     @classmethod
@@ -268,6 +304,14 @@ SOURCES: dict[str, str] = {
     "refine.ratio_denominator": "reference code (paper App. D writes V(G_j))",
     **{f"hrac.{k}": "reference code (HRAC)" for k in ("hidden", "embedding_dim", "lr", "margin_pos",
                                                      "margin_neg", "goal_loss_coeff", "adjacency_steps")},
+    **{f"{lvl}.{k}": "LESSON code (STAR-REFERENCE.md)" for lvl in ("lesson_low", "lesson_high")
+       for k in ("hidden", "actor_lr", "critic_lr", "alpha", "tau", "gamma", "batch_size")},
+    **{f"{lvl}.learn_alpha": "LESSON code (fixed alpha 0.2)" for lvl in ("lesson_low", "lesson_high")},
+    **{f"lesson.{k}": "LESSON code (STAR-REFERENCE.md)" for k in (
+        "c", "latent_dim", "subgoal_bound", "low_reward_scale", "phi_hidden", "phi_lr", "phi_batch_size",
+        "phi_margin")},
+    "lesson_high.reward_scale": "ours (as tutor.reward_scale, paper Table 1's 0.1 for HIRO's high level)",
+    "lesson.phi_warmup": "ours (LESSON code: 'after a warm-up', length not in STAR-REFERENCE.md)",
     "run.steps": "paper Fig. 2 (5M)", "run.eval_every": "reference code",
     "run.eval_episodes": "reference code",
 }
@@ -286,6 +330,9 @@ _POINT = {
     "commander.epsilon_decay": (0.995, _POINT_SRC),
     "commander.lr": (0.1, _POINT_SRC),
     "hrac.train_every": (5000, _POINT_SRC),
+    "lesson_low.hidden": ((64, 64), _POINT_SRC),
+    "lesson_high.hidden": ((64, 64), _POINT_SRC),
+    "lesson.phi_warmup": (2000, _POINT_SRC),
 }
 ENV_OVERRIDES: dict[str, dict[str, tuple[Any, str]]] = {
     "AntMaze-v0": {},

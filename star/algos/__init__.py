@@ -3,9 +3,10 @@ from .base import Agent, HierarchicalAgent
 from .gara import GARA
 from .hiro import HIRO
 from .hrac import HRAC
+from .lesson import LESSON
 from .star import STAR
 
-ALGOS = {"star": STAR, "gara": GARA, "hiro": HIRO, "hrac": HRAC}
+ALGOS = {"star": STAR, "gara": GARA, "hiro": HIRO, "hrac": HRAC, "lesson": LESSON}
 
 
 def make_agent(name: str, cfg, env):
@@ -16,4 +17,4 @@ def make_agent(name: str, cfg, env):
     return cls(cfg, env)
 
 
-__all__ = ["ALGOS", "Agent", "HierarchicalAgent", "make_agent", "STAR", "GARA", "HIRO", "HRAC"]
+__all__ = ["ALGOS", "Agent", "HierarchicalAgent", "make_agent", "STAR", "GARA", "HIRO", "HRAC", "LESSON"]
