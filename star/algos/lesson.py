@@ -137,13 +137,13 @@ class Representation:
 
     def state_dict(self) -> dict:
         return {"phi": self.phi.state_dict(), "opt": self.opt.state_dict(), "store": self.store.state_dict(),
-                "updates": self.updates}
+                "updates": self.updates, "loss": self._loss.clone()}
 
     def load_state_dict(self, s: dict) -> None:
         self.phi.load_state_dict(s["phi"])
         self.opt.load_state_dict(s["opt"])
         self.store.load_state_dict(s["store"])
-        self.updates = s["updates"]
+        self.updates, self._loss = s["updates"], s["loss"].clone()
 
 
 class LESSON:

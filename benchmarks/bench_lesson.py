@@ -1,0 +1,100 @@
+"""LESSON's figures, in the form of the others': throughput on AntMaze-v0 and learning curves on
+the point twins.
+
+    # env steps/s, LESSON beside baselines run in the same process (same machine load):
+    python3 benchmarks/bench_lesson.py throughput --steps 3000 --algos lesson,hiro
+    # learning curves: the runs come from the shared script, with the same seeds and budget ...
+    python3 benchmarks/star_learning.py --envs PointMaze-v0,PointMazeCam-v0 --algos lesson \
+        --seeds 0,1,2 --steps 30000 --workers 2 --out runs/learning
+    # ... and this summarises every run directory there (any algorithm) into one JSON:
+    python3 benchmarks/bench_lesson.py learning --runs runs/learning
+
+Throughput reuses `bench_star_throughput.run` (paper-size networks, evaluation off, 1 torch
+thread), so its figures compare with `throughput_AntMaze-v0.json`; it adds LESSON's time shares
+(phi, low SAC, high SAC). Results go to benchmarks/results/lesson_*.json.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import platform
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))
+sys.path.insert(0, str(HERE))
+
+from bench_star_throughput import run  # noqa: E402
+
+
+def machine() -> dict:
+    load = os.getloadavg() if hasattr(os, "getloadavg") else None
+    return {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
+            "python": platform.python_version(), "loadavg_at_end": [round(v, 2) for v in load] if load else None}
+
+
+def cmd_throughput(a) -> None:
+    res = []
+    for algo in a.algos.split(","):
+        r = run(algo, a.env, a.steps, profile=False)
+        res.append(r)
+        print(json.dumps(r), flush=True)
+    out = Path(a.out) / f"lesson_throughput_{a.env}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"command": " ".join(sys.argv), "machine": machine(), "results": res}, indent=1))
+    print(out)
+
+
+def cmd_learning(a) -> None:
+    root = Path(a.runs)
+    groups = defaultdict(dict)  # (env, algo) -> seed -> rows
+    for d in sorted(root.glob("*")):
+        log, cfgf = d / "log.csv", d / "config.json"
+        if not (log.exists() and cfgf.exists()):
+            continue
+        run_cfg = json.loads(cfgf.read_text())["config"]["run"]
+        rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(open(log))]
+        groups[(run_cfg["env_id"], run_cfg["algo"])][run_cfg["seed"]] = rows
+    if not groups:
+        raise SystemExit(f"bench_lesson learning: no run directories with log.csv under {root}")
+    summary = []
+    for (env, algo), seeds in sorted(groups.items()):
+        steps = sorted(set.intersection(*(set(r["step"] for r in rows) for rows in seeds.values())))
+        by = {s: {int(r["step"]): r for r in rows} for s, rows in seeds.items()}
+        summary.append({
+            "env": env, "algo": algo, "seeds": sorted(seeds), "steps": [int(s) for s in steps],
+            "success_mean": [round(sum(by[s][int(t)]["success"] for s in seeds) / len(seeds), 3) for t in steps],
+            "success_per_seed": {str(s): [by[s][int(t)]["success"] for t in steps] for s in seeds},
+            "eval_distance_mean": [round(sum(by[s][int(t)]["eval_distance"] for s in seeds) / len(seeds), 2)
+                                   for t in steps],
+            "wall_s_per_seed": {str(s): rows[-1]["wall_s"] for s, rows in seeds.items()}})
+        print(json.dumps({k: summary[-1][k] for k in ("env", "algo", "seeds", "steps", "success_mean",
+                                                        "eval_distance_mean")}))
+    out = Path(a.out) / "lesson_learning.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"command": " ".join(sys.argv), "machine": machine(), "runs": str(root),
+                               "curves": summary}, indent=1))
+    print(out)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    t = sub.add_parser("throughput")
+    t.add_argument("--steps", type=int, default=3000)
+    t.add_argument("--env", default="AntMaze-v0")
+    t.add_argument("--algos", default="lesson,hiro")
+    t.add_argument("--out", default=str(HERE / "results"))
+    lr = sub.add_parser("learning")
+    lr.add_argument("--runs", default="runs/learning")
+    lr.add_argument("--out", default=str(HERE / "results"))
+    a = ap.parse_args()
+    {"throughput": cmd_throughput, "learning": cmd_learning}[a.cmd](a)
+
+
+if __name__ == "__main__":
+    main()
