@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-__all__ = ["TD3Config", "CommanderConfig", "ForwardModelConfig", "RefineConfig", "HRACConfig",
+__all__ = ["TD3Config", "TutorConfig", "CommanderConfig", "ForwardModelConfig", "RefineConfig", "HRACConfig",
            "SACConfig", "LessonConfig", "RunConfig", "Config", "SOURCES", "ConfigError"]
 
 
@@ -44,6 +44,14 @@ class TD3Config:
     critic_loss: str = "mse"      # "mse" (TD3 paper) | "huber" (reference code)
     critic_weight_decay: float = 0.0  # reference code 1e-4
     updates_per_step: float = 1.0  # gradient updates per call of the level (Tutor: per decision)
+    bf16: bool = False            # bfloat16 autocast for the update's matrix products (ours; AMX CPUs)
+
+
+@dataclass
+class TutorConfig(TD3Config):
+    correction: bool = True           # HIRO's off-policy correction of sampled subgoals
+    correction_samples: int = 8       # candidates = original + achieved + this many around the latter
+    correction_dtype: str = "bfloat16"  # the candidates' scoring pass only ("float32" for exact)
 
 
 @dataclass
@@ -153,7 +161,7 @@ class RunConfig:
 class Config:
     run: RunConfig = field(default_factory=RunConfig)
     controller: TD3Config = field(default_factory=lambda: TD3Config(gamma=0.95))
-    tutor: TD3Config = field(default_factory=lambda: TD3Config(reward_scale=0.1))
+    tutor: TutorConfig = field(default_factory=lambda: TutorConfig(reward_scale=0.1))
     commander: CommanderConfig = field(default_factory=CommanderConfig)
     forward_model: ForwardModelConfig = field(default_factory=ForwardModelConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
@@ -312,6 +320,7 @@ SOURCES: dict[str, str] = {
         "phi_margin")},
     "lesson_high.reward_scale": "ours (as tutor.reward_scale, paper Table 1's 0.1 for HIRO's high level)",
     "lesson.phi_warmup": "ours (LESSON code: 'after a warm-up', length not in STAR-REFERENCE.md)",
+    "tutor.correction": "paper App. B (HIRO)", "tutor.correction_samples": "reference code (HIRO)",
     "run.steps": "paper Fig. 2 (5M)", "run.eval_every": "reference code",
     "run.eval_episodes": "reference code",
 }
