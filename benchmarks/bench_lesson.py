@@ -9,9 +9,12 @@ the point twins.
     # ... and this summarises every run directory there (any algorithm) into one JSON:
     python3 benchmarks/bench_lesson.py learning --runs runs/learning
 
-Throughput reuses `bench_star_throughput.run` (paper-size networks, evaluation off, 1 torch
-thread), so its figures compare with `throughput_AntMaze-v0.json`; it adds LESSON's time shares
-(phi, low SAC, high SAC). Results go to benchmarks/results/lesson_*.json.
+Throughput measures as `bench_star_throughput.run` does (the paper's per-env config, evaluation
+and checkpoints off, 1 torch thread, `Trainer.learn`), so its figures compare with
+`throughput_AntMaze-v0.json`, plus LESSON's time shares (phi, low SAC, high SAC). By default it
+sets `lesson.phi_warmup=0` so that a short measurement is LESSON's steady state (phi updated
+every step) rather than its warm-up; `--set KEY=VALUE` adds overrides (to every algorithm).
+Results go to benchmarks/results/lesson_*.json.
 """
 from __future__ import annotations
 
@@ -21,14 +24,29 @@ import json
 import os
 import platform
 import sys
+import tempfile
+import time
 from collections import defaultdict
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
-sys.path.insert(0, str(HERE))
 
-from bench_star_throughput import run  # noqa: E402
+from star.config import Config  # noqa: E402
+from star.train import Trainer  # noqa: E402
+
+
+def run(algo: str, env: str, steps: int, overrides: dict) -> dict:
+    cfg = Config.for_env(env, algo).override({"run.steps": steps, "run.eval_every": 10**9,
+                                              "run.checkpoint_every": 10**9, **overrides})
+    with tempfile.TemporaryDirectory() as d:
+        tr = Trainer(cfg, d, progress=False, tensorboard=False)
+        t0 = time.perf_counter()
+        tr.learn()
+        wall = time.perf_counter() - t0
+    return {"algo": algo, "env": env, "steps": steps, "wall_s": round(wall, 1), "steps_per_s": round(steps / wall, 1),
+            **{f"{k}_share": round(v / wall, 4) for k, v in tr.agent.timers.items()},
+            "overrides": overrides}
 
 
 def machine() -> dict:
@@ -40,7 +58,9 @@ def machine() -> dict:
 def cmd_throughput(a) -> None:
     res = []
     for algo in a.algos.split(","):
-        r = run(algo, a.env, a.steps, profile=False)
+        over = {"lesson.phi_warmup": 0} if algo == "lesson" else {}
+        over.update(kv.split("=", 1) for kv in a.set)
+        r = run(algo, a.env, a.steps, over)
         res.append(r)
         print(json.dumps(r), flush=True)
     out = Path(a.out) / f"lesson_throughput_{a.env}.json"
@@ -88,6 +108,7 @@ def main():
     t.add_argument("--steps", type=int, default=3000)
     t.add_argument("--env", default="AntMaze-v0")
     t.add_argument("--algos", default="lesson,hiro")
+    t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     t.add_argument("--out", default=str(HERE / "results"))
     lr = sub.add_parser("learning")
     lr.add_argument("--runs", default="runs/learning")
