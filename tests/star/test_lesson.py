@@ -148,9 +148,10 @@ def _latent_reaching(agent, random: bool, n=30, h=20):
 
 def test_short_run_reaches_latent_subgoals_better_than_random(tmp_path):
     # phi and the low level at their reference sizes but 64-64 SAC nets (the point twin's); the
-    # high level keeps its batch of 128 windows, so in 3000 steps only phi and the low level learn.
+    # high level keeps its batch of 128 windows, so in 2000 steps only phi and the low level learn
+    # (1000 of them from random actions). Seeds 0-2 gave latent ratios 0.50-0.60, xy 0.49-0.65.
     cfg = Config.for_env("PointMaze-v0", "lesson").override({
-        "lesson_high.hidden": (32, 32), "run.start_steps": 1000, "lesson.phi_warmup": 500, "run.steps": 3000,
+        "lesson_high.hidden": (32, 32), "run.start_steps": 1000, "lesson.phi_warmup": 500, "run.steps": 2000,
         "run.eval_every": 10**9, "run.checkpoint_every": 10**9})
     tr = Trainer(cfg, tmp_path / "run", progress=False, tensorboard=False).learn()
     lat, xy = _latent_reaching(tr.agent, random=False)
