@@ -139,6 +139,7 @@ class LessonConfig:
     phi_warmup: int = 10_000          # env steps before phi is trained (then every step)
     phi_margin: float = 1.0           # hinge: max(0, margin - ||phi(s_t) - phi(s_t+c)||^2)
     phi_buffer_size: int = 200_000    # stored states (per step, with each episode's last state)
+    phi_input: str = "full"           # "full" observation (reference) | "no_time": without its last dim, t * 0.001
 
 
 @dataclass
@@ -320,6 +321,7 @@ SOURCES: dict[str, str] = {
         "phi_margin")},
     "lesson_high.reward_scale": "ours (as tutor.reward_scale, paper Table 1's 0.1 for HIRO's high level)",
     "lesson.phi_warmup": "ours (LESSON code: 'after a warm-up', length not in STAR-REFERENCE.md)",
+    "lesson.phi_input": "LESSON code (full observation)",
     "tutor.correction": "paper App. B (HIRO)", "tutor.correction_samples": "reference code (HIRO)",
     "run.steps": "paper Fig. 2 (5M)", "run.eval_every": "reference code",
     "run.eval_episodes": "reference code",

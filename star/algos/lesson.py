@@ -1,7 +1,8 @@
 """LESSON (Li et al., ICLR 2021, "Learning Subgoal Representations with Slow Dynamics").
 
 Two SAC levels over a learned latent subgoal space; no oracle psi, no partition.
-- phi(s): an MLP on the full observation (100, 100, latent_dim = 2), trained every step after
+- phi(s): an MLP on the full observation (100, 100, latent_dim = 2; `lesson.phi_input=no_time`
+  drops the time feature, see docs/lesson.md), trained every step after
   `lesson.phi_warmup` on the slowness loss (`slowness_loss`): features that change little from
   one step to the next, and at least `phi_margin` apart (squared) for states c steps apart.
 - High level (SAC, input (s, task goal)): every c = 50 steps an absolute latent subgoal
@@ -104,24 +105,33 @@ class Representation:
 
     def __init__(self, obs_dim: int, cfg: LessonConfig, seed: int = 0):
         self.cfg = cfg
-        self.phi = mlp(obs_dim, cfg.phi_hidden, cfg.latent_dim)
+        if cfg.phi_input not in ("full", "no_time"):
+            raise ValueError(f"lesson.phi_input={cfg.phi_input!r}; use 'full' (the reference) or 'no_time'")
+        # "no_time": without the last observation dim, the time feature t * 0.001 of every env in
+        # `envs`, which phi can otherwise turn into a clock (slow, and c steps apart: a zero loss)
+        self.cols = slice(0, obs_dim - 1) if cfg.phi_input == "no_time" else slice(0, obs_dim)
+        self.phi = mlp(self.cols.stop, cfg.phi_hidden, cfg.latent_dim)
         self.opt = make_adam(self.phi.parameters(), cfg.phi_lr)
         self.store = TrajectoryStore(cfg.phi_buffer_size, obs_dim, cfg.c, cfg.phi_batch_size, seed)
         self._in = torch.zeros(1, obs_dim)
         self.updates = 0
         self._loss = torch.tensor(float("nan"))
 
+    def encode(self, obs: torch.Tensor) -> torch.Tensor:
+        """phi of a batch of full observations (..., obs_dim) -> (..., latent_dim)."""
+        return self.phi(obs[..., self.cols])
+
     @torch.no_grad()
     def embed(self, obs: np.ndarray) -> np.ndarray:
         self._in[0] = torch.from_numpy(np.asarray(obs, dtype=np.float32))
-        return self.phi(self._in)[0].numpy().astype(np.float64)
+        return self.encode(self._in)[0].numpy().astype(np.float64)
 
     def update(self) -> bool:
         """One Adam step on a fresh batch of triples; False if the store holds none yet."""
         batch = self.store.sample()
         if batch is None:
             return False
-        z = self.phi(torch.cat(batch))  # (3B, latent_dim): one forward for the three states
+        z = self.encode(torch.cat(batch))  # (3B, latent_dim): one forward for the three states
         z_t, z_t1, z_tc = z.chunk(3)
         loss = slowness_loss(z_t, z_t1, z_tc, self.cfg.phi_margin)
         self.opt.zero_grad(set_to_none=True)
@@ -254,7 +264,7 @@ class LESSON:
             return
         b, out, n = buf.sample(), self._low_batch, self.obs_dim
         with torch.no_grad():
-            z = self.rep.phi(torch.cat([b["s"], b["s2"]]))  # (2B, k)
+            z = self.rep.encode(torch.cat([b["s"], b["s2"]]))  # (2B, k)
             z_s, z_s2 = z.chunk(2)
             out["x"][:, :n], out["x"][:, n:] = b["s"], b["g"] - z_s
             out["x2"][:, :n], out["x2"][:, n:] = b["s2"], b["g"] - z_s2

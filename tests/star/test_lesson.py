@@ -89,6 +89,18 @@ def test_trajectory_store_pairs_states_of_one_episode_only_across_the_ring():
     assert st.n_anchors == len(alive) == int(st.anchor.sum())
 
 
+def test_phi_without_time_ignores_the_time_feature():
+    rep = Representation(5, LessonConfig(phi_input="no_time"), seed=0)
+    obs = torch.randn(4, 5)
+    later = obs.clone()
+    later[:, -1] += 0.3  # the same states at another time
+    assert torch.equal(rep.encode(obs), rep.encode(later))
+    full = Representation(5, LessonConfig(), seed=0)
+    assert not torch.equal(full.encode(obs), full.encode(later))
+    with pytest.raises(ValueError, match="phi_input"):
+        Representation(5, LessonConfig(phi_input="nope"))
+
+
 def test_store_rejects_a_ring_too_small_for_the_period():
     with pytest.raises(ValueError, match="phi_buffer_size"):
         TrajectoryStore(5, 2, c=5, batch_size=4)
