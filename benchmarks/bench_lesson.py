@@ -8,6 +8,8 @@ the point twins.
         --seeds 0,1,2 --steps 30000 --workers 2 --out runs/learning
     # ... and this summarises every run directory there (any algorithm) into one JSON:
     python3 benchmarks/bench_lesson.py learning --runs runs/learning
+    # what phi became (position or clock) in saved runs:
+    python3 benchmarks/bench_lesson.py phi runs/learning/PointMaze-v0-lesson-s*
 
 Throughput measures as `bench_star_throughput.run` does (the paper's per-env config, evaluation
 and checkpoints off, 1 torch thread, `Trainer.learn`), so its figures compare with
@@ -101,6 +103,48 @@ def cmd_learning(a) -> None:
     print(out)
 
 
+def _r2(z, f) -> float:
+    """The share of z's variance explained by an affine function of f."""
+    import numpy as np
+    a = np.c_[f, np.ones(len(f))]
+    coef, *_ = np.linalg.lstsq(a, z, rcond=None)
+    return float(1 - (z - a @ coef).var(0).sum() / z.var(0).sum())
+
+
+def cmd_phi(a) -> None:
+    """What phi became in saved LESSON runs: how much of it the position (x, y, quadratic) and the
+    time feature (the observation's last dim) explain, over the states in phi's ring."""
+    import gymnasium as gym
+    import numpy as np
+    import torch
+
+    import envs  # noqa: F401
+    from star.algos import make_agent
+    from star.run import RunDir
+    rows = []
+    for p in a.runs:
+        run = RunDir(p)
+        cfg, state = run.read_config(), run.load_checkpoint()
+        if cfg.run.algo != "lesson":
+            continue
+        agent = make_agent("lesson", cfg, gym.make(cfg.run.env_id))
+        agent.load_state_dict(state["agent"])
+        x = agent.rep.store.obs[: agent.rep.store.size]
+        with torch.no_grad():
+            z = agent.rep.encode(x).numpy()
+        x = x.numpy()
+        xy = x[:, :2]
+        rows.append({"run": str(p), "env": cfg.run.env_id, "seed": cfg.run.seed, "phi_input": cfg.lesson.phi_input,
+                     "step": state["step"], "phi_loss": round(agent.rep.loss, 4),
+                     "r2_xy_quadratic": round(_r2(z, np.c_[xy, xy**2, xy[:, :1] * xy[:, 1:]]), 3),
+                     "r2_time": round(_r2(z, x[:, -1:]), 3)})
+        print(json.dumps(rows[-1]), flush=True)
+    out = Path(a.out) / "lesson_phi.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"command": " ".join(sys.argv), "runs": rows}, indent=1))
+    print(out)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -113,8 +157,11 @@ def main():
     lr = sub.add_parser("learning")
     lr.add_argument("--runs", default="runs/learning")
     lr.add_argument("--out", default=str(HERE / "results"))
+    ph = sub.add_parser("phi", help="what phi learned in saved runs (position vs time feature)")
+    ph.add_argument("runs", nargs="+")
+    ph.add_argument("--out", default=str(HERE / "results"))
     a = ap.parse_args()
-    {"throughput": cmd_throughput, "learning": cmd_learning}[a.cmd](a)
+    {"throughput": cmd_throughput, "learning": cmd_learning, "phi": cmd_phi}[a.cmd](a)
 
 
 if __name__ == "__main__":
