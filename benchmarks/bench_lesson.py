@@ -13,7 +13,8 @@ the point twins.
 
 Throughput measures as `bench_star_throughput.run` does (the paper's per-env config, evaluation
 and checkpoints off, 1 torch thread, `Trainer.learn`), so its figures compare with
-`throughput_AntMaze-v0.json`, plus LESSON's time shares (phi, low SAC, high SAC). By default it
+`throughput_AntMaze-v0.json` (CPU seconds of this process beside wall time: steps per
+CPU-second is what a quiet core would give on this shared machine), plus LESSON's time shares (phi, low SAC, high SAC). By default it
 sets `lesson.phi_warmup=0` so that a short measurement is LESSON's steady state (phi updated
 every step) rather than its warm-up; `--set KEY=VALUE` adds overrides (to every algorithm).
 Results go to benchmarks/results/lesson_*.json.
@@ -43,10 +44,12 @@ def run(algo: str, env: str, steps: int, overrides: dict) -> dict:
                                               "run.checkpoint_every": 10**9, **overrides})
     with tempfile.TemporaryDirectory() as d:
         tr = Trainer(cfg, d, progress=False, tensorboard=False)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         tr.learn()
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     return {"algo": algo, "env": env, "steps": steps, "wall_s": round(wall, 1), "steps_per_s": round(steps / wall, 1),
+            "cpu_s": round(cpu, 1), "steps_per_cpu_s": round(steps / cpu, 1),
+            "load_avg_1min": round(os.getloadavg()[0], 2),
             **{f"{k}_share": round(v / wall, 4) for k, v in tr.agent.timers.items()},
             "overrides": overrides}
 
