@@ -170,14 +170,17 @@ def cmd_audit(args) -> int:
         add(2, "trajectories", "unknown", "goal_sequences.json holds no episode: conditions 2-4 not checked")
     pairs_done: dict[tuple[int, int], defs.PairResult] = {}
     for e, ep in enumerate(run.episodes):
-        rep2 = defs.distinct_goals(ep.goals)
+        traj = defs.abstract_trajectory(ep.goals)
+        of = f"{len(traj)} goals ({len(ep.goals)} Commander decisions)"
+        rep2 = defs.distinct_goals(traj)
         if rep2:
             a, b, g = rep2[0]
-            add(2, f"ep {e} goals", "violated", f"partition {g} is chosen at steps {a} and {b}" +
-                (f" (+{len(rep2) - 1} more repeats)" if len(rep2) > 1 else ""), episode=e, repeats=rep2)
+            add(2, f"ep {e} goals", "violated", f"{of}: partition {g} is goal {a} and again goal {b}" +
+                (f" (+{len(rep2) - 1} more repeats)" if len(rep2) > 1 else ""), episode=e, repeats=rep2,
+                trajectory=traj)
         else:
-            add(2, f"ep {e} goals", "holds", f"{len(ep.goals)} goals, distinct partitions", episode=e)
-        for i, j in zip(ep.goals, ep.goals[1:]):
+            add(2, f"ep {e} goals", "holds", f"{of}, distinct partitions", episode=e, trajectory=traj)
+        for i, j in zip(traj, traj[1:]):
             if (i, j) not in pairs_done:
                 try:
                     pairs_done[(i, j)] = _pair_result(run, i, j, args)

@@ -6,7 +6,10 @@ docs/verify.md for each definition as the paper writes it and as it is checked h
 - `partition_check`: condition (1) of Definition 3 for a box partition: the boxes lie inside
   psi-space [low, high], their interiors are pairwise disjoint, and their union is all of it.
   Exact: only comparisons of the stored floats, no volume arithmetic.
-- `distinct_goals`: condition (2): along a Commander trajectory, distinct goals have disjoint
+- `abstract_trajectory`: the Commander's goal sequence with consecutive repeats collapsed (it
+  re-issues its target every k steps until it is reached: staying on a goal is one goal of the
+  trajectory, not several).
+- `distinct_goals`: condition (2): along that trajectory, distinct goals have disjoint
   abstractions; with disjoint boxes that means no partition index is chosen twice.
 - `pairwise_reachability`: Definition 1 / condition (3) under the forward model F_k:
   F_k(psi, G_j) in G_j for every psi in G_i. Sound (`reach.check`); a violation comes with a
@@ -27,7 +30,7 @@ import reach
 from reach import Box, Network
 
 __all__ = [
-    "PartitionReport", "partition_check", "distinct_goals", "PairResult", "forward_input_box",
+    "PartitionReport", "partition_check", "abstract_trajectory", "distinct_goals", "PairResult", "forward_input_box",
     "pairwise_reachability", "RewardBound", "reward_epsilon", "Unavailable",
 ]
 
@@ -121,6 +124,11 @@ def partition_check(boxes: Box, low: torch.Tensor, high: torch.Tensor, max_overl
 
 
 # ------------------------------------------------------------------------------------ condition 2
+def abstract_trajectory(goals: list[int]) -> list[int]:
+    """The goal sequence with consecutive repeats collapsed: [3, 1, 1, 1, 2] -> [3, 1, 2]."""
+    return [g for pos, g in enumerate(goals) if pos == 0 or goals[pos - 1] != g]
+
+
 def distinct_goals(goals: list[int]) -> list[tuple[int, int, int]]:
     """Condition (2): (position a, position b, partition index) for every goal index chosen again
     later in the trajectory (first repeat of each index). Empty means the condition holds."""

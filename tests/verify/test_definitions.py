@@ -5,7 +5,7 @@ import math
 import torch
 
 from reach import Box
-from verify.definitions import distinct_goals, forward_input_box, partition_check, reward_epsilon
+from verify.definitions import abstract_trajectory, distinct_goals, forward_input_box, partition_check, reward_epsilon
 
 LOW, HIGH = torch.tensor([0.0, 0.0]), torch.tensor([2.0, 2.0])
 
@@ -62,3 +62,11 @@ def test_reward_epsilon_is_exact_on_a_box():
     r = -torch.linalg.vector_norm(torch.tensor([3.0, 0.5]) - pts, dim=-1)
     assert float((r + 2.5).abs().max()) <= rb.epsilon
     assert reward_epsilon(box, [0.5, 0.5]).epsilon == math.hypot(0.5, 0.5)  # goal inside: r_max = 0
+
+
+def test_abstract_trajectory_collapses_consecutive_repeats_only():
+    assert abstract_trajectory([3, 1, 1, 1]) == [3, 1]
+    assert abstract_trajectory([0, 0, 1, 0]) == [0, 1, 0]
+    assert abstract_trajectory([]) == []
+    assert distinct_goals(abstract_trajectory([3, 1, 1, 1])) == []
+    assert distinct_goals(abstract_trajectory([0, 0, 1, 1, 0])) == [(0, 2, 0)]
