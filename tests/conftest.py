@@ -17,3 +17,17 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 def examples(n: int) -> int:
     """Example count for a property test: n in CI, 10x under the long profile."""
     return n * 10 if os.environ.get("HYPOTHESIS_PROFILE") == "long" else n
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _restore_domain_registry():
+    """Tests may register domains (planted unsound ones too): none leaks into the next test."""
+    import reach
+
+    before = dict(reach.DOMAINS)
+    yield
+    reach.DOMAINS.clear()
+    reach.DOMAINS.update(before)
