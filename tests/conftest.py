@@ -3,6 +3,7 @@ HYPOTHESIS_PROFILE=long python3 -m pytest tests/reach -k sound"""
 
 import os
 
+import pytest
 from hypothesis import HealthCheck, settings
 
 settings.register_profile(
@@ -13,13 +14,6 @@ settings.register_profile(
 )
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
-
-def examples(n: int) -> int:
-    """Example count for a property test: n in CI, 10x under the long profile."""
-    return n * 10 if os.environ.get("HYPOTHESIS_PROFILE") == "long" else n
-
-
-import pytest  # noqa: E402
 
 
 @pytest.fixture(autouse=True)

@@ -148,7 +148,7 @@ def test_unsound_mode_is_tighter_and_matches_the_primal_value():
 # ------------------------------------------------------------------ property tests (reach.testing)
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 
-from conftest import examples  # noqa: E402
+from tests.profiles import examples  # noqa: E402
 from reach.testing import candidate_points, check_sound, network_and_box  # noqa: E402
 
 

@@ -6,7 +6,7 @@ import pytest
 import torch
 from hypothesis import given, settings
 
-from conftest import examples
+from tests.profiles import examples
 from reach import Box, bounds, get_domain
 from reach.testing import candidate_points, check_sound, network_and_box, random_network
 

@@ -11,7 +11,7 @@ import pytest
 import reach
 from verify.cli import main
 
-from conftest import BOXES, verify_cli, write_run
+from tests.verify.conftest import BOXES, verify_cli, write_run
 
 needs_check = pytest.mark.skipif(not hasattr(reach, "check"), reason="reach.check (branch bab) not merged yet")
 # the end-to-end checks run the default domain (deeppoly); set e.g. ["--domain", "zonotope"] to vary
@@ -155,7 +155,7 @@ def test_vnnlib_dimension_mismatch_is_bad_input(tmp_path):
 
 
 def test_vnnlib_malformed_property_names_the_line(tmp_path):
-    from conftest import REPO  # noqa: F401
+    from tests.verify.conftest import REPO  # noqa: F401
     onnx = pytest.importorskip("onnx")
     from onnx import TensorProto, helper, numpy_helper
     import numpy as np

@@ -8,7 +8,7 @@ import reach
 from reach import Box
 from verify.cli import main
 
-from conftest import verify_cli
+from tests.verify.conftest import verify_cli
 
 
 def test_campaign_on_the_registered_domains_is_clean():
