@@ -22,6 +22,8 @@ own evaluation error, into the constant term using the concrete bounds of the la
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from ..box import Box
@@ -41,20 +43,26 @@ class LinearBounds:
         self.lower_A, self.lower_b, self.upper_A, self.upper_b = lower_A, lower_b, upper_A, upper_b
 
 
-def _mv(A: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """Batched matrix-vector product: A (B, R, n) or (R, n), x (B, n) -> (B, R)."""
+def _mv(A: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
+    """Batched matrix-vector products against the rows of A: A (B, R, n) or (R, n), X (B, k, n)
+    -> (B, k, R), [b, j, r] = A[b, r] . X[b, j]. Computed as X A^T on a transposed view of A,
+    which BLAS does several times faster than A X for k this small."""
     if A.dim() == 2:
-        return x @ A.t()
-    return torch.bmm(A, x.unsqueeze(-1)).squeeze(-1)
+        return X @ A.t()
+    return torch.bmm(X, A.transpose(1, 2))
 
 
-def _mv2(A: torch.Tensor, x1: torch.Tensor, x2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """A @ x1 and A @ x2 in one product."""
-    if A.dim() == 2:
-        y = torch.stack([x1, x2], dim=1) @ A.t()  # (B, 2, R)
-        return y[:, 0], y[:, 1]
-    y = torch.bmm(A, torch.stack([x1, x2], dim=-1))  # (B, R, 2)
-    return y[..., 0], y[..., 1]
+class _Workspace:
+    """Three flat buffers for the (B, 2R, n) tensors of one back-substitution chain (lam, its
+    positive part, the substituted form), reused at every step: fresh tensors of that size cost
+    page faults at every allocation."""
+
+    def __init__(self, rows: int, width: int, dtype: torch.dtype):
+        self.bufs = [torch.empty(rows * width, dtype=dtype) for _ in range(3)]
+        self.rows = rows
+
+    def view(self, j: int, shape: tuple[int, int, int]) -> torch.Tensor:
+        return self.bufs[j][: self.rows * shape[2]].view(shape)
 
 
 class DeepPoly(Domain):
@@ -82,7 +90,20 @@ class DeepPoly(Domain):
         if self.sound:
             n = lo.shape[-1]
             w = w + 5 * gamma(n + 2, self.dtype) * torch.maximum(lo.abs(), hi.abs()) + self.err.compute_abs(n)
-        return c - w, 2 * w
+        cw, w2 = c - w, 2 * w
+        # the same vectors times 2^s, for the products with lam and P (_backsubstitute): m 2^s <= 2^T keeps them far
+        # from overflow, and lifts the error floor (n + 2) tiny far above the subnormal range
+        if cw.numel() < 4096:  # too small for subnormals to cost anything
+            return cw, w2, cw, w2, 1.0
+        m = float(torch.maximum(cw.abs().amax(), w2.amax()))
+        if not (0.0 < m < math.inf):
+            return cw, w2, cw, w2, 1.0
+        T = 64 if self.dtype == torch.float32 else 256
+        s = max(0, min(T, T - math.frexp(m)[1]))
+        if s == 0:
+            return cw, w2, cw, w2, 1.0
+        f = math.ldexp(1.0, s)
+        return cw, w2, cw * f, w2 * f, math.ldexp(1.0, -s)
 
     def _relaxation(self, z_lo: torch.Tensor, z_hi: torch.Tensor):
         """ReLU lines: x <= su z + tu, x >= sl z. Returns su, tu, sl, each (B, n)."""
@@ -116,8 +137,11 @@ class DeepPoly(Domain):
         return rel * mag + self.err.compute_abs(n) * 2
 
     # ------------------------------------------------------------------ the chain
-    def _backsubstitute(self, params, k, rows, state, keep_linear=False):
-        """Upper bounds of the stacked rows [z_k[rows]; -z_k[rows]], (B, 2R), best over stages."""
+    def _backsubstitute(self, params, k, rows, state, keep_linear=False, scaled=True):
+        """Upper bounds of the stacked rows [z_k[rows]; -z_k[rows]], (B, 2R), best over stages.
+        `scaled`: concretise with the pre-scaled stage vectors (_mv_stage); should any bound
+        come out non-finite, the chain is recomputed without them, so that an overflow of the
+        scaled products can never show."""
         p = params[k]
         eps_k = state["eps"][k]
         if rows is None:  # every neuron
@@ -129,45 +153,81 @@ class DeepPoly(Domain):
         # (2R, n), shared by the batch until the first relaxation, or (B, 2R, n)
         lam = torch.cat([W, -W], dim=-2)
         a = torch.cat([b, -b], dim=-1) + torch.cat([e, e], dim=1)  # (B, 2R)
+        B, R2 = a.shape
+        width = max(max(q.n_in, q.n_out) for q in params[:k])
+        # big chains reuse three buffers; small ones (one box) are cheaper without the bookkeeping
+        ws = _Workspace(B * R2, width, lam.dtype) if B * R2 * width >= 1 << 15 else None
+        li = None  # the workspace buffer holding lam (None: lam is not in the workspace)
         best = None
         for i in range(k - 1, -1, -1):
             # lam is in terms of x_{i+1} = act(z_i); relax that activation, then substitute z_i
             q = params[i]
-            P = lam.clamp(min=0)
-            v = state["v"][i]
-            if q.relu:
-                su, tu, sl = state["relax"][i]
-                d = su - sl
-                x1 = sl * (q.b - v)
-                x2 = tu + d * q.b + (su + sl) * v
+            free = [j for j in range(3) if j != li]
+            if ws is None or lam.dim() == 2:
+                P = lam.clamp(min=0)
             else:
-                x1 = q.b - v
-                x2 = 2 * v
+                P = torch.clamp(lam, min=0, out=ws.view(free[0], lam.shape))
+            # rows [x1, c - w] and [x2, 2 w] (the stage of x_{i+1}, maybe pre-scaled: _stage)
+            Xl, Xp, inv = self._stage_rows(state, i, scaled)
             if i + 1 < k and self.concretize_every_layer:  # on x_{i+1}'s box (stage k-1: interval, known)
-                cw, w2 = state["stage"][i + 1]
-                s1, c1 = _mv2(lam, x1, cw)
-                s2, c2 = _mv2(P, x2, w2)
+                y1 = _mv(lam, Xl)  # (B, 2, 2R): lam x1, lam (c - w)
+                y2 = _mv(P, Xp)  # P x2, P (2 w)
+                if inv != 1.0:
+                    y1[:, 1] *= inv
+                    y2[:, 1] *= inv
+                s1, c1, s2, c2 = y1[:, 0], y1[:, 1], y2[:, 0], y2[:, 1]
                 best = self._keep_best(best, c1, c2, a)
             else:
-                s1 = _mv(lam, x1)
-                s2 = _mv(P, x2)
+                s1 = _mv(lam, Xl[:, :1])[:, 0]
+                s2 = _mv(P, Xp[:, :1])[:, 0]
             a_new = a + s1 + s2
             if self.sound:
                 a_new = a_new + 2 * self.err.u * (a.abs() + s1.abs() + s2.abs())
             a = a_new
             if q.relu:
-                M = lam * sl.unsqueeze(1)  # (B, 2R, n_{i+1})
+                su, tu, sl = state["relax"][i]
+                d = state["x"][i][0]
+                if ws is None:
+                    M = lam * sl.unsqueeze(1)
+                    mj = None
+                else:
+                    mj = free[1]
+                    M = torch.mul(lam, sl.unsqueeze(1), out=ws.view(mj, (B, R2, q.n_out)))  # (B, 2R, n_{i+1})
                 M.addcmul_(P, d.unsqueeze(1))
             else:
-                M = lam
-            lam = torch.matmul(M, q.W)  # (B, 2R, n_i)
-        P = lam.clamp(min=0)
-        cw, w2 = state["stage"][0]
-        c1 = _mv(lam, cw)
-        c2 = _mv(P, w2)
+                M, mj = lam, li
+            if M.dim() == 2 or ws is None:
+                lam, li = torch.matmul(M, q.W), None  # (B, 2R, n_i)
+            else:
+                li = next(j for j in range(3) if j != mj)  # lam and P are dead now
+                lam = ws.view(li, (B, R2, q.n_in))
+                torch.mm(M.view(-1, q.n_out), q.W, out=lam.view(-1, q.n_in))  # (B, 2R, n_i)
+        if ws is None or lam.dim() == 2:
+            P = lam.clamp(min=0)
+        else:
+            P = torch.clamp(lam, min=0, out=ws.view(next(j for j in range(3) if j != li), lam.shape))
+        stage = state["stage"][0]
+        inv = stage[4] if scaled else 1.0
+        c1 = _mv(lam, (stage[2] if scaled else stage[0]).unsqueeze(1))[:, 0]
+        c2 = _mv(P, (stage[3] if scaled else stage[1]).unsqueeze(1))[:, 0]
+        if inv != 1.0:
+            c1 = c1 * inv
+            c2 = c2 * inv
         best = self._keep_best(best, c1, c2, a)
+        if scaled and any(st[4] != 1.0 for st in state["stage"][:k]) and not bool(torch.isfinite(best).all()):
+            return self._backsubstitute(params, k, rows, state, keep_linear, scaled=False)
         linear = (lam, a) if keep_linear else None
         return best, linear
+
+    @staticmethod
+    def _stage_rows(state, i, scaled):
+        """The (B, 2, n) rows a step through layer i multiplies lam and P with, and the scale to
+        undo on the second: the pre-stacked ones of `run`, or unscaled ones, built here."""
+        if scaled:
+            return state["X"][i]
+        _, x1, x2 = state["x"][i]
+        cw, w2 = state["stage"][i + 1][:2]
+        return torch.stack([x1, cw], dim=1), torch.stack([x2, w2], dim=1), 1.0
 
     def _keep_best(self, best, c1, c2, a):
         val = c1 + c2 + a
@@ -196,7 +256,7 @@ class DeepPoly(Domain):
         lo, hi, batch_shape, empty = self.prepare(network, box)
         params = network.params(self.dtype)
         L = len(params)
-        state = {"B": lo.shape[0], "eps": [], "v": [], "relax": [], "stage": [self._stage(lo, hi)]}
+        state = {"B": lo.shape[0], "eps": [], "v": [], "relax": [], "stage": [self._stage(lo, hi)], "x": [], "X": []}
         x_lo, x_hi = lo, hi
         ibp = (lo, hi)  # plain interval propagation alongside, intersected in at every layer
         layer_bounds: list[LayerBounds] = []
@@ -262,6 +322,18 @@ class DeepPoly(Domain):
                 state["relax"].append(None)
                 x_lo, x_hi = z_lo, z_hi
             state["stage"].append(self._stage(x_lo, x_hi))
+            if k < L - 1:  # what substituting through this layer needs, for every later layer
+                v = state["v"][k]
+                if p.relu:
+                    su, tu, sl = state["relax"][k]
+                    d = su - sl
+                    x1 = sl * (p.b - v)
+                    x2 = tu + d * p.b + (su + sl) * v
+                else:
+                    d, x1, x2 = None, p.b - v, 2 * v
+                state["x"].append((d, x1, x2))
+                st = state["stage"][-1]
+                state["X"].append((torch.stack([x1, st[2]], dim=1), torch.stack([x2, st[3]], dim=1), st[4]))
         out = self.finish(x_lo, x_hi, batch_shape, empty)
         res = Result(out, layer_bounds, Box(lo, hi, _check=False))
         res.extra["linear"] = linear
