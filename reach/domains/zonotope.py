@@ -40,12 +40,14 @@ class Zonotope(Domain):
         super().__init__(sound, dtype)
         self.intersect_interval = intersect_interval
 
-    def _concrete(self, c, G, e) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Sound (lower, upper) of the zonotope, and its generator radius sum_g |G_g|."""
-        rad = G.abs().sum(dim=1)
+    def _concrete(self, c, G, e, scratch=None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Sound (lower, upper) of the zonotope, and its generator radius sum_g |G_g|. G is kept
+        generator-major, (g, B, n); `scratch`, if given, is a flat buffer for |G|."""
+        absG = G.abs() if scratch is None else torch.abs(G, out=scratch[: G.numel()].view(G.shape))
+        rad = absG.sum(dim=0)
         if not self.sound:
             return c - rad, c + rad, rad
-        slack = e + self.err.compute_rel(G.shape[1]) * rad
+        slack = e + self.err.compute_rel(G.shape[0]) * rad
         lo, hi = self.err.outward(c - rad, c + rad, slack)
         return lo, hi, rad
 
@@ -54,7 +56,6 @@ class Zonotope(Domain):
         B, n = lo.shape
         c = (lo + hi) / 2
         r = (hi - lo) / 2
-        G = torch.diag_embed(r)  # (B, g = n, n)
         rad = r  # an upper bound on sum_g |G_g|, for the error terms only
         e = torch.zeros_like(c)
         if self.sound:  # the centre/radius rounding, at most u |x| per coordinate
@@ -62,6 +63,20 @@ class Zonotope(Domain):
         ibp = (lo, hi)
         layer_bounds: list[LayerBounds] = []
         params = network.params(self.dtype)
+        # The generators are stored generator-major, G (g, B, n), so that the affine map is one
+        # matrix product on the (g B, n) view. Generators with one nonzero coordinate each (the
+        # input's diag(r), a ReLU's fresh ones) are kept as (values (nc, B), coordinates (nc,))
+        # until the next affine map: their image is then values x the W^T rows of their
+        # coordinates, which is exactly what the matrix product would compute.
+        G = None
+        sparse = (r.t(), torch.arange(n))
+        g_max, g = 0, n
+        for p in params:
+            g_max = max(g_max, g * B * max(p.n_in, p.n_out))
+            g += p.n_out if p.relu else 0
+        big = g_max >= 1 << 16
+        bufs = [torch.empty(g_max, dtype=c.dtype) for _ in range(3)] if big else None
+        cur = 0
         for p in params:
             # ---- affine: c' = W c + b, G' = G W^T, e' = |W| e + rounding + the network's error
             if self.sound:
@@ -72,8 +87,20 @@ class Zonotope(Domain):
             else:
                 e = e @ p.absWT
             c = torch.addmm(p.b, c, p.WT)
-            G = torch.matmul(G, p.WT)  # (B, g, n_out)
-            z_lo, z_hi, rad = self._concrete(c, G, e)
+            g0 = 0 if G is None else G.shape[0]
+            g1 = g0 + (0 if sparse is None else sparse[1].numel())
+            if big:
+                cur = (cur + 1) % 2
+                G_new = bufs[cur][: g1 * B * p.n_out].view(g1, B, p.n_out)
+            else:
+                G_new = torch.empty(g1, B, p.n_out, dtype=c.dtype)
+            if G is not None:
+                torch.mm(G.view(g0 * B, -1), p.WT, out=G_new[:g0].view(g0 * B, p.n_out))
+            if sparse is not None:
+                vals, cols = sparse
+                torch.mul(vals.unsqueeze(-1), p.WT[cols].unsqueeze(1), out=G_new[g0:])
+            G, sparse = G_new, None
+            z_lo, z_hi, rad = self._concrete(c, G, e, bufs[2] if big else None)
             if self.intersect_interval:
                 ibp = interval_affine(self, p, *ibp)
                 z_lo, z_hi = torch.maximum(z_lo, ibp[0]), torch.minimum(z_hi, ibp[1])
@@ -92,7 +119,7 @@ class Zonotope(Domain):
             if self.sound:
                 band = self.err.up(band * (1 + 4 * self.err.u))
             mu = torch.where(unstable, band, torch.zeros_like(band)) / 2
-            G = G * lam.unsqueeze(1)
+            G.mul_(lam)
             if self.sound:
                 u = self.err.u
                 e = (lam * e) * (1 + 2 * u) + 2 * u * (lam * (c.abs() + rad) + mu) + self.err.compute_abs(2)
@@ -102,11 +129,15 @@ class Zonotope(Domain):
             rad = lam * rad * (1 + 2 * self.err.u) + mu
             cols = torch.nonzero(unstable.any(dim=0)).flatten()
             if cols.numel():  # fresh noise symbols, only for neurons unstable somewhere in the batch
-                fresh = torch.zeros(B, cols.numel(), c.shape[1], dtype=c.dtype)
-                fresh.scatter_(2, cols.view(1, -1, 1).expand(B, -1, 1), mu[:, cols].unsqueeze(-1))
-                G = torch.cat([G, fresh], dim=1)
+                sparse = (mu[:, cols].t(), cols)
         out_lo, out_hi = interval_relu(*layer_bounds[-1]) if params[-1].relu else layer_bounds[-1]
         out = self.finish(out_lo, out_hi, batch_shape, empty)
         res = Result(out, layer_bounds, Box(lo, hi, _check=False))
-        res.extra["zonotope"] = ZonotopeState(c, G, e)
+        gens = G.transpose(0, 1)
+        if sparse is not None:  # a last ReLU's fresh generators, made dense
+            vals, cols = sparse
+            fresh = torch.zeros(B, cols.numel(), c.shape[1], dtype=c.dtype)
+            fresh.scatter_(2, cols.view(1, -1, 1).expand(B, -1, 1), vals.t().unsqueeze(-1))
+            gens = torch.cat([gens, fresh], dim=1)
+        res.extra["zonotope"] = ZonotopeState(c, gens.contiguous(), e)
         return res
