@@ -4,7 +4,8 @@
 
 For a 15-32-32-5 network (STAR's forward model size) and a 5-(6x50)-5 network (ACAS Xu size),
 at batch 1 and 4096 (1024 for the ACAS size too), float32 and float64: boxes/s (median of
-repeated calls after a warm-up) and the mean output width. "deeppoly/backsub" is DeepPoly
+repeated calls after a warm-up; with --cpu-time the best process CPU time instead, steadier on a
+shared machine) and the mean output width. "deeppoly/backsub" is DeepPoly
 without per-layer concretisation (CROWN's bound), the reference for width.
 Prints a table and writes JSON.
 """
@@ -41,15 +42,17 @@ def boxes(n_in: int, batch: int, half_width: float, seed: int = 0) -> Box:
     return Box(c - half_width, c + half_width)
 
 
-def time_call(fn, min_time: float, min_reps: int = 5) -> float:
+def time_call(fn, min_time: float, min_reps: int = 5, cpu_time: bool = False) -> float:
+    """Median wall-clock seconds per call or, with `cpu_time`, the least process CPU time."""
+    clock = time.process_time if cpu_time else time.perf_counter
     fn()  # warm-up (allocations, caches)
     times = []
     start = time.perf_counter()
     while len(times) < min_reps or time.perf_counter() - start < min_time:
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        times.append(clock() - t0)
+    return min(times) if cpu_time else statistics.median(times)
 
 
 def main(argv=None) -> int:
@@ -57,6 +60,8 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="shorter timing loops")
     ap.add_argument("--json", default="benchmarks/results/reach.json")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    ap.add_argument("--cpu-time", action="store_true", help="best process CPU time, not median wall clock "
+                    "(for loaded machines; with --threads 1 it is the single-core cost)")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -71,7 +76,7 @@ def main(argv=None) -> int:
             for dtype in (torch.float32, torch.float64):
                 for name, opts in DOMAINS:
                     dom = get_domain(name.split("/")[0], sound=True, dtype=dtype, **opts)
-                    t = time_call(lambda: dom.run(net, box), min_time)
+                    t = time_call(lambda: dom.run(net, box), min_time, cpu_time=args.cpu_time)
                     out = dom.run(net, box).output
                     rows.append({
                         "network": net_name, "domain": name, "batch": batch,
@@ -86,6 +91,7 @@ def main(argv=None) -> int:
     meta = {
         "machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
         "torch": torch.__version__, "threads": torch.get_num_threads(), "sound": True,
+        "timing": "best process CPU time" if args.cpu_time else "median wall clock",
         "box half-widths": {"15-32-32-5": 0.1, "5-(6x50)-5": 0.05},
     }
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)

@@ -23,6 +23,7 @@ own evaluation error, into the constant term using the concrete bounds of the la
 from __future__ import annotations
 
 import math
+import threading
 
 import torch
 
@@ -52,13 +53,28 @@ def _mv(A: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
     return torch.bmm(X, A.transpose(1, 2))
 
 
+_CACHE = threading.local()  # per thread: a workspace kept between calls (see _Workspace)
+_CACHE_MAX = 1 << 23  # elements per buffer; larger workspaces are not kept
+
+
 class _Workspace:
     """Three flat buffers for the (B, 2R, n) tensors of one back-substitution chain (lam, its
     positive part, the substituted form), reused at every step: fresh tensors of that size cost
-    page faults at every allocation."""
+    page faults at every allocation. Up to `_CACHE_MAX` elements per buffer, the buffers are kept
+    for the thread's next chain; nothing returned to a caller may live in them."""
 
     def __init__(self, rows: int, width: int, dtype: torch.dtype):
-        self.bufs = [torch.empty(rows * width, dtype=dtype) for _ in range(3)]
+        size = rows * width
+        if size <= _CACHE_MAX:
+            cache = getattr(_CACHE, "bufs", None)
+            if cache is None:
+                cache = _CACHE.bufs = {}
+            bufs = cache.get(dtype)
+            if bufs is None or bufs[0].numel() < size:
+                bufs = cache[dtype] = [torch.empty(size, dtype=dtype) for _ in range(3)]
+        else:
+            bufs = [torch.empty(size, dtype=dtype) for _ in range(3)]
+        self.bufs = bufs
         self.rows = rows
 
     def view(self, j: int, shape: tuple[int, int, int]) -> torch.Tensor:
@@ -216,6 +232,8 @@ class DeepPoly(Domain):
         best = self._keep_best(best, c1, c2, a)
         if scaled and any(st[4] != 1.0 for st in state["stage"][:k]) and not bool(torch.isfinite(best).all()):
             return self._backsubstitute(params, k, rows, state, keep_linear, scaled=False)
+        if keep_linear and li is not None:
+            lam = lam.clone()  # out of the workspace, which the next chain reuses
         linear = (lam, a) if keep_linear else None
         return best, linear
 
