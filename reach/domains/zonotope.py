@@ -69,7 +69,7 @@ class Zonotope(Domain):
         # until the next affine map: their image is then values x the W^T rows of their
         # coordinates, which is exactly what the matrix product would compute.
         G = None
-        sparse = (r.t(), torch.arange(n))
+        sparse = (r.t(), None)  # None: every coordinate, in order
         g_max, g = 0, n
         for p in params:
             g_max = max(g_max, g * B * max(p.n_in, p.n_out))
@@ -88,17 +88,23 @@ class Zonotope(Domain):
                 e = e @ p.absWT
             c = torch.addmm(p.b, c, p.WT)
             g0 = 0 if G is None else G.shape[0]
-            g1 = g0 + (0 if sparse is None else sparse[1].numel())
+            g1 = g0 + (0 if sparse is None else sparse[0].shape[0])
             if big:
                 cur = (cur + 1) % 2
                 G_new = bufs[cur][: g1 * B * p.n_out].view(g1, B, p.n_out)
+            elif G is None:  # small, only the input's generators: no buffer needed
+                G_new = None
             else:
                 G_new = torch.empty(g1, B, p.n_out, dtype=c.dtype)
             if G is not None:
                 torch.mm(G.view(g0 * B, -1), p.WT, out=G_new[:g0].view(g0 * B, p.n_out))
             if sparse is not None:
                 vals, cols = sparse
-                torch.mul(vals.unsqueeze(-1), p.WT[cols].unsqueeze(1), out=G_new[g0:])
+                rows = (p.WT if cols is None else p.WT[cols]).unsqueeze(1)
+                if G_new is None:
+                    G_new = (vals.unsqueeze(-1) * rows).contiguous()
+                else:
+                    torch.mul(vals.unsqueeze(-1), rows, out=G_new[g0:])
             G, sparse = G_new, None
             z_lo, z_hi, rad = self._concrete(c, G, e, bufs[2] if big else None)
             if self.intersect_interval:
