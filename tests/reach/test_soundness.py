@@ -73,3 +73,32 @@ def test_float32_module_outputs_inside_sound_bounds():
         for dtype in (torch.float64, torch.float32):
             b = bounds(net, box, name, dtype=dtype, **opts)
             assert (y >= b.lower).all() and (y <= b.upper).all(), name
+
+
+@pytest.mark.parametrize("scale,dead", [(1.0, 0.0), (1e-6, 0.0), (1e3, 0.3), (1.0, 0.5)])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_large_batches_are_sound_and_match_single_boxes(scale, dead, dtype):
+    """Big batches take other code paths (reused workspaces, subnormal scaling, the generator
+    layout of the zonotope): every box of a 1,024-box batch is checked against sampled and
+    corner points in float32 and float64, and a few boxes against their one-box bounds."""
+    widths = [6, 48, 48, 48, 4]
+    net = random_network(widths, seed=11, scale=scale, dead_fraction=dead)
+    g = torch.Generator().manual_seed(2)
+    c = torch.randn(1024, widths[0], generator=g, dtype=torch.float64) * (1 + 10 * (scale > 10))
+    hw = torch.rand(1024, widths[0], generator=g, dtype=torch.float64) * 0.3
+    hw[::7] = 0.0  # some zero-width boxes in the batch
+    box = Box(c - hw, c + hw)
+    x = torch.cat([box.sample(24, g), box.vertices()[:, ::5]], dim=1)  # (1024, N, 6)
+    y64 = net(x)
+    y32 = net(x.float()).double()
+    for name, opts in DOMAINS:
+        out = bounds(net, box, name, dtype=dtype, **opts)
+        lo, hi = out.lower.unsqueeze(1), out.upper.unsqueeze(1)
+        for y in (y64, y32):
+            assert (y >= lo).all() and (y <= hi).all(), (name, opts)
+        for i in (0, 7, 500):
+            one = bounds(net, box[i], name, dtype=dtype, **opts)
+            tol = 1e-4 if dtype == torch.float32 else 1e-9
+            scale_i = 1 + out.upper[i].abs().max()
+            assert torch.allclose(one.lower, out.lower[i], rtol=tol, atol=tol * scale_i), (name, i)
+            assert torch.allclose(one.upper, out.upper[i], rtol=tol, atol=tol * scale_i), (name, i)
