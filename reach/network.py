@@ -8,9 +8,9 @@ cast per dtype on demand, cached. Loading never executes code: torch files are r
 
 from __future__ import annotations
 
+import io
 import os
 import pickle
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +19,8 @@ from typing import Iterable, Sequence
 import numpy as np
 import torch
 from torch import nn
+
+from .files import atomic_write_bytes
 
 __all__ = ["Affine", "Network", "NetworkFormatError"]
 
@@ -255,7 +257,6 @@ class Network:
     def save(self, path: str | os.PathLike) -> None:
         """Write the network atomically as a torch file of plain tensors, lists and strings
         (readable with `weights_only=True`). A `.npz` suffix writes a numpy archive instead."""
-        path = Path(path)
         payload = {
             "format": FORMAT,
             "version": VERSION,
@@ -265,25 +266,16 @@ class Network:
             "evaluated": [bool(l.evaluated) for l in self.layers],
             "meta": _plain_meta(self.meta),
         }
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                if path.suffix == ".npz":
-                    arrays = {"relu": np.array(payload["relu"]), "evaluated": np.array(payload["evaluated"])}
-                    for i, l in enumerate(self.layers):
-                        arrays[f"W{i}"] = l.W.numpy()
-                        arrays[f"b{i}"] = l.b.numpy()
-                    np.savez(f, **arrays)
-                else:
-                    torch.save(payload, f)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        buf = io.BytesIO()
+        if Path(path).suffix == ".npz":
+            arrays = {"relu": np.array(payload["relu"]), "evaluated": np.array(payload["evaluated"])}
+            for i, l in enumerate(self.layers):
+                arrays[f"W{i}"] = l.W.numpy()
+                arrays[f"b{i}"] = l.b.numpy()
+            np.savez(buf, **arrays)
+        else:
+            torch.save(payload, buf)
+        atomic_write_bytes(path, buf.getvalue())
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "Network":
