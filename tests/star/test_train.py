@@ -111,3 +111,19 @@ def test_config_from_file_and_overrides(tmp_path):
     assert cfg.sources()["commander.lr"] == "user override"
     assert Config.for_env("AntFall-v0").sources()["commander.lr"] == "paper App. C.1"
     assert cfg.override({"run.steps": "5e6"}).run.steps == 5_000_000
+
+
+def test_tensorboard_log_is_written_and_readable(tmp_path):
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out = tmp_path / "tb-run"
+    Trainer(_cfg(steps=1000), out, progress=False).learn()
+    acc = EventAccumulator(str(out / "tb"))
+    acc.Reload()
+    tags = acc.Tags()["scalars"]
+    assert tags, "no scalar in the TensorBoard log"
+    csv_header = (out / "log.csv").read_text().splitlines()[0].split(",")
+    assert set(tags) <= set(csv_header)  # the same quantities as the CSV log
+    some = acc.Scalars(tags[0])
+    assert some and some[-1].step <= 1000
