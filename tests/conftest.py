@@ -25,3 +25,14 @@ def _restore_domain_registry():
     yield
     reach.DOMAINS.clear()
     reach.DOMAINS.update(before)
+
+
+@pytest.fixture(autouse=True)
+def _seed_global_generators():
+    """Tests that draw from torch's or numpy's global generator are deterministic."""
+    import numpy as np
+    import torch
+
+    torch.manual_seed(0)
+    np.random.seed(0)
+    yield

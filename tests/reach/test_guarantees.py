@@ -50,12 +50,15 @@ def test_interval_is_not_exact_on_those_networks():
 @pytest.mark.parametrize("domain", ALL)
 def test_zero_width_box_gives_zero_width_output(domain):
     net = random_network([6, 32, 32, 4], seed=1)
-    x = torch.randn(5, 6, dtype=torch.float64)
-    b = bounds(net, Box.point(x), domain, sound=False)
-    y = net(x)
-    assert torch.allclose(b.lower, y, rtol=1e-12, atol=1e-12) and torch.allclose(b.upper, y, rtol=1e-12, atol=1e-12)
-    s = bounds(net, Box.point(x), domain)
-    assert (s.upper - s.lower).max() < 1e-4
+    for seed in range(5):
+        x = torch.randn(5, 6, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+        b = bounds(net, Box.point(x), domain, sound=False)
+        y = net(x)
+        assert torch.allclose(b.lower, y, rtol=1e-12, atol=1e-12) and torch.allclose(b.upper, y, rtol=1e-12, atol=1e-12)
+        # sound: as wide as the float32 evaluation error of the network can be (~3e-5 relative
+        # here: gamma32 of 35-term dot products, times the magnitudes inside, over 3 layers)
+        s = bounds(net, Box.point(x), domain)
+        assert (s.upper - s.lower).max() < 1e-4 * (1 + y.abs().max())
 
 
 def test_first_layer_bounds_are_identical_for_all_domains():
