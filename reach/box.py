@@ -137,6 +137,12 @@ class Box:
     def __getitem__(self, idx) -> "Box":
         if self.lower.dim() == 1:
             raise TypeError("cannot index a single (unbatched) Box; its shape is (n,)")
+        parts = idx if isinstance(idx, tuple) else (idx,)
+        if any(p is Ellipsis for p in parts) or len(parts) > len(self.batch_shape):
+            raise TypeError(
+                f"Box indexing selects boxes of the batch (batch shape {tuple(self.batch_shape)}); "
+                "to keep some dimensions build Box(box.lower[..., dims], box.upper[..., dims])"
+            )
         return Box(self.lower[idx], self.upper[idx], empty=self.empty[idx], _check=False)
 
     def to(self, dtype: torch.dtype) -> "Box":

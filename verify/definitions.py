@@ -15,7 +15,8 @@ docs/verify.md for each definition as the paper writes it and as it is checked h
   F_k(psi, G_j) in G_j for every psi in G_i. Sound (`reach.check`); a violation comes with a
   concrete psi in G_i whose predicted successor, re-evaluated here, lies outside G_j.
 - `reward_epsilon`: condition (4): the smallest epsilon with |r(g_m) - r(s)| <= epsilon for all
-  s in the final goal's box, r(s) = -||task_goal - s||_2. Exact for a box.
+  s in the final goal's box, r(s) = -||task_goal - s||_2 over the goal's coordinates (the first
+  len(task_goal) psi coordinates). Exact for a box.
 """
 
 from __future__ import annotations
@@ -210,7 +211,7 @@ def pairwise_reachability(
         split_by_ratio = _bab("split_by_ratio")
         rr = split_by_ratio(net, box, Gj, domain, tau1=tau1, tau2=tau2, split_dims=list(range(d)))
         vol_i = Gi.volume()
-        vols = rr.leaves[..., :d].volume() if hasattr(rr.leaves, "volume") else None
+        vols = Box(rr.leaves.lower[:, :d], rr.leaves.upper[:, :d], _check=False).volume()  # psi part only
         fr: dict[str, float] = {}
         for v, vol in zip(rr.verdicts, vols.tolist()):
             fr[v] = fr.get(v, 0.0) + (vol / float(vol_i) if float(vol_i) > 0 else 0.0)
@@ -237,7 +238,10 @@ def reward_epsilon(box: Box, task_goal, g_m=None) -> RewardBound:
     max_s |r(g_m) - r(s)| = max(r(g_m) - r_min, r_max - r(g_m)). Without g_m (no final state
     saved) the bound for the worst g_m in the box is returned: r_max - r_min."""
     goal = torch.as_tensor(task_goal, dtype=torch.float64)
-    lo, hi = box.lower.double(), box.upper.double()
+    k = goal.shape[0]  # the goal's coordinates are the first k psi coordinates
+    lo, hi = box.lower.double()[:k], box.upper.double()[:k]
+    if g_m is not None:
+        g_m = list(g_m)[:k]
     near = torch.linalg.vector_norm(goal - goal.clamp(lo, hi)).item()
     far = torch.linalg.vector_norm(torch.maximum((goal - lo).abs(), (goal - hi).abs())).item()
     r_min, r_max = -far, -near

@@ -152,7 +152,14 @@ def load_goal_sequences(path: str | Path, partition: Partition) -> list[Episode]
         fin = ep.get("final_state_psi")
         task = ep.get("task_goal")
         fin = _numbers(path, f"episode {e} final_state_psi", fin, partition.dim) if fin is not None else None
-        task = _numbers(path, f"episode {e} task_goal", task, partition.dim) if task is not None else None
+        if task is not None:
+            # the task goal is compared with the first len(task_goal) psi coordinates (x, y[, z]:
+            # every env's psi starts with the goal's coordinates; Cam's adds the heading)
+            task = _numbers(path, f"episode {e} task_goal", task, None)
+            if not 1 <= len(task) <= partition.dim:
+                raise RunFormatError(
+                    path, f"episode {e} task_goal has {len(task)} values; expected 1 to {partition.dim} "
+                    "(the goal's coordinates are the first psi coordinates)")
         out.append(Episode(goals, fin, task))
     return out
 

@@ -177,3 +177,7 @@ def test_indexing_and_stack():
     assert Box.stack([b, box2()]).batch_shape == (5,)
     with pytest.raises(TypeError):
         box2()[0]
+    with pytest.raises(TypeError, match="selects boxes of the batch"):
+        b[..., :1]
+    with pytest.raises(TypeError, match="selects boxes of the batch"):
+        b[0, 1]

@@ -70,3 +70,32 @@ def test_abstract_trajectory_collapses_consecutive_repeats_only():
     assert abstract_trajectory([]) == []
     assert distinct_goals(abstract_trajectory([3, 1, 1, 1])) == []
     assert distinct_goals(abstract_trajectory([0, 0, 1, 1, 0])) == [(0, 2, 0)]
+
+
+def test_reward_epsilon_uses_the_goal_coordinates_only():
+    """Cam's psi is (x, y, cos h, sin h) while its task goal is (x, y): the heading is no part
+    of the reward."""
+    box4 = Box([0.0, 0.0, -1.0, -1.0], [2.0, 2.0, 1.0, 1.0])
+    box2 = Box([0.0, 0.0], [2.0, 2.0])
+    a = reward_epsilon(box4, [3.0, 1.0], [1.0, 1.0, 0.5, -0.5])
+    b = reward_epsilon(box2, [3.0, 1.0], [1.0, 1.0])
+    assert a.epsilon == b.epsilon and a.r_range == b.r_range
+
+
+def test_ratio_volumes_split_g_i_by_leaf_verdict():
+    """F_k(psi, G_j) = psi (identity on the psi part, as ReLU(x) - ReLU(-x)): from G_i = [0, 2]^2
+    toward G_j = [0, 1] x [0, 2], half of G_i reaches and half does not; the fractions of V(G_i)
+    per leaf verdict sum to 1 over many leaves."""
+    from reach import Network
+    from verify.definitions import pairwise_reachability
+
+    d = 2
+    W1 = torch.zeros(2 * d, 3 * d, dtype=torch.float64)
+    W1[:d, :d] = torch.eye(d)
+    W1[d:, :d] = -torch.eye(d)
+    W2 = torch.cat([torch.eye(d), -torch.eye(d)], dim=1).double()
+    net = Network.from_layers([(W1, torch.zeros(2 * d)), (W2, torch.zeros(d))])
+    r = pairwise_reachability(net, Box([0.0, 0.0], [2.0, 2.0]), Box([0.0, 0.0], [1.0, 2.0]), "interval")
+    assert r.verdict == "violated"
+    assert math.isclose(sum(r.volumes.values()), 1.0, rel_tol=1e-9)
+    assert r.volumes.get("reach", 0.0) >= 0.4 and r.volumes.get("no_reach", 0.0) >= 0.4
