@@ -156,6 +156,7 @@ class RunConfig:
     l: int = 10                       # the Tutor's (HIRO high level's) action period
     device: str = "cpu"
     threads: int = 1                  # torch threads: 1 is fastest for these small nets on a shared CPU
+    flush_denormal: bool = True       # subnormal floats flushed to zero in training (docs/star.md)
 
 
 @dataclass

@@ -5,9 +5,16 @@ What makes it lean (the update is the cost of a hierarchical agent, not the simu
   gathered into preallocated tensors (`index_select(out=...)`), target noise drawn in place.
 - the twin critics are one module whose weights are stacked `(2, n_in, n_out)`: both Q heads
   are one batched matrix product per layer (`baddbmm`), one backward, one optimiser step.
-- Adam with `fused=True` (falls back to `foreach=True`); the actor's gradient is taken with
-  `torch.autograd.grad` over the actor's parameters only, so no critic weight gradient is
-  computed for it; target networks follow by one `_foreach_lerp_`.
+- the update's gradients are written by hand (`_Workspace`): the forward pass keeps its
+  activations in preallocated tensors, the backward pass is the chain rule of the MLPs written
+  as `out=` matrix products into gradient tensors attached to the parameters once, ReLU's
+  derivative is one `threshold_backward`. No autograd graph, no `zero_grad`, no per-step
+  allocation of activations. The actor's step needs only dQ1/da, so the critic's weight
+  gradients and its last layer's forward are not computed for it. `update_autograd` is the
+  same step through autograd (the reference the tests compare with; `bf16=True` uses it under
+  bfloat16 autocast).
+- Adam with `fused=True` (falls back to `foreach=True`); target networks follow by one
+  `_foreach_lerp_`.
 
 `TD3.update()` is one critic step and (every `policy_freq`) one actor step. The class knows
 nothing of goals: the levels (Controller, Tutor, HIRO's high level) build its inputs.
@@ -73,7 +80,9 @@ class TwinCritic(nn.Module):
         h = x.unsqueeze(0).expand(heads, *x.shape)
         last = len(self.weights) - 1
         for i, (W, b) in enumerate(zip(self.weights, self.biases)):
-            h = torch.baddbmm(b[:heads], h, W[:heads])
+            if heads != W.shape[0]:  # a slice only when needed: its backward would copy W's grad
+                W, b = W[:heads], b[:heads]
+            h = torch.baddbmm(b, h, W)
             if i < last:
                 h = torch.relu(h)
         return h
@@ -119,6 +128,27 @@ class ReplayBuffer:
         self.gen.set_state(s["gen"])
 
 
+class _Workspace:
+    """The preallocated activations and gradient buffers of one batch size."""
+
+    def __init__(self, td3: "TD3", B: int):
+        self.B = B
+        hidden, n_in, n_act = td3.cfg.hidden, td3.n_in, td3.n_act
+        z = torch.zeros
+        self.y = z(B, 1)
+        self.xa2 = td3._xa.unsqueeze(0).expand(2, B, n_in + n_act)  # a view: both heads, one input
+        self.critic_h = [z(2, B, h) for h in hidden] + [z(2, B, 1)]
+        self.critic_g = [z(2, B, h) for h in hidden] + [z(2, B, 1)]
+        self.q_err = z(2, B, 1)
+        self.actor_h = [z(B, h) for h in hidden] + [z(B, n_act)]
+        self.actor_g = [z(B, h) for h in hidden] + [z(B, n_act)]
+        self.pi = z(B, n_act)
+        self.xpi = z(B, n_in + n_act)
+        self.q1_h = [z(B, h) for h in hidden]
+        self.q1_g = [z(B, h) for h in hidden]
+        self.g_pi = z(B, n_act)
+
+
 class TD3:
     """TD3 on inputs `x` (already including any goal) and actions in [-max_action, max_action].
 
@@ -151,6 +181,11 @@ class TD3:
         self.total_updates = 0
         self.actor_extra_loss = None  # f(x, pi) -> scalar added to the actor's loss (HRAC)
         self._last_loss = torch.tensor(float("nan"))
+        self.actor_layers = [m for m in self.actor.net if isinstance(m, nn.Linear)]
+        for p in self._online:  # written in place by every update (never None, never zeroed)
+            p.grad = torch.zeros_like(p)
+        self._neg_max_action = -self.max_action
+        self._ws = _Workspace(self, cfg.batch_size)
 
     # ----------------------------------------------------------------------------- acting
     @torch.no_grad()
@@ -174,11 +209,117 @@ class TD3:
             if self.buffer.size < self.cfg.batch_size:
                 return
             batch = self.buffer.sample()
-        b = batch
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.cfg.bf16):
-            self._update(b)
+        if self.cfg.bf16:
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                self.update_autograd(batch)
+            return
+        x, a, r, x2, done = batch["x"], batch["a"], batch["r"], batch["x2"], batch["done"]
+        if x.shape[0] != self.cfg.batch_size:
+            raise ValueError(f"TD3.update: a batch of {x.shape[0]} rows; this TD3 is built for batch_size "
+                             f"{self.cfg.batch_size}")
+        w = self._ws
+        with torch.no_grad():
+            y = self._target_q(x2, r, done, w)
+            self._critic_step(x, a, y, w)
+            self.total_updates += 1
+            if self.total_updates % self.cfg.policy_freq == 0:
+                self._actor_step(x, w)
+                torch._foreach_lerp_(self._target, self._online, self.cfg.tau)
 
-    def _update(self, b) -> None:
+    def _target_q(self, x2, r, done, w: "_Workspace") -> torch.Tensor:
+        """y = r + gamma (1 - done) min_k Q'_k(x2, clip(pi'(x2) + clipped noise))."""
+        cfg = self.cfg
+        self._noise.normal_(0.0, cfg.policy_noise).clamp_(-cfg.noise_clip, cfg.noise_clip)
+        a2 = self.actor_target(x2).add_(self._noise)
+        torch.minimum(a2, self.max_action, out=a2)
+        torch.maximum(a2, self._neg_max_action, out=a2)
+        self._x2a[:, : self.n_in] = x2
+        self._x2a[:, self.n_in:] = a2
+        q_next = self.critic_target(self._x2a).amin(dim=0)  # (B, 1)
+        return torch.addcmul(r, 1.0 - done, q_next, value=cfg.gamma, out=w.y)
+
+    def _critic_step(self, x, a, y, w: "_Workspace") -> None:
+        """Both heads' forward keeping activations, then the chain rule into the critic's grads."""
+        self._xa[:, : self.n_in] = x
+        self._xa[:, self.n_in:] = a
+        Ws, bs, hs = self.critic.weights, self.critic.biases, w.critic_h
+        h = w.xa2
+        last = len(Ws) - 1
+        for i in range(last + 1):
+            torch.baddbmm(bs[i], h, Ws[i], out=hs[i])
+            if i < last:
+                hs[i].relu_()
+            h = hs[i]
+        d = torch.sub(hs[last], y, out=w.q_err)  # (2, B, 1): q - y
+        B = x.shape[0]
+        # loss = sum over the heads of the mean over the batch (TD3's Q1 loss + Q2 loss)
+        if self.cfg.critic_loss == "huber":
+            self._last_loss = F.smooth_l1_loss(d, torch.zeros_like(d), reduction="sum") / B
+            g = torch.clamp(d, -1.0, 1.0, out=w.critic_g[last]).mul_(1.0 / B)
+        else:
+            self._last_loss = torch.sum(d * d) / B
+            g = torch.mul(d, 2.0 / B, out=w.critic_g[last])
+        for i in range(last, -1, -1):
+            W, b = Ws[i], bs[i]
+            h_in = hs[i - 1] if i > 0 else w.xa2
+            torch.bmm(h_in.transpose(1, 2), g, out=W.grad)
+            torch.sum(g, dim=1, keepdim=True, out=b.grad)
+            if i > 0:
+                g_in = torch.bmm(g, W.transpose(1, 2), out=w.critic_g[i - 1])
+                g = torch.ops.aten.threshold_backward.grad_input(g_in, hs[i - 1], 0.0, grad_input=g_in)
+        self.critic_opt.step()
+
+    def _actor_step(self, x, w: "_Workspace") -> None:
+        """Minimise -mean Q1(x, pi(x)) (+ `actor_extra_loss`) by the chain rule through Q1's
+        input: dQ1/da needs Q1's hidden activations, not its last layer's output."""
+        lins, hs = self.actor_layers, w.actor_h
+        h, last = x, len(lins) - 1
+        for i, lin in enumerate(lins):
+            torch.addmm(lin.bias, h, lin.weight.t(), out=hs[i])
+            if i < last:
+                hs[i].relu_()
+            h = hs[i]
+        t = torch.tanh_(hs[last])  # hs[last] now holds tanh(z)
+        pi = torch.mul(t, self.max_action, out=w.pi)
+        w.xpi[:, : self.n_in] = x
+        w.xpi[:, self.n_in:] = pi
+        Ws, bs, ks = self.critic.weights, self.critic.biases, w.q1_h
+        k, qlast = w.xpi, len(Ws) - 1
+        for i in range(qlast):
+            torch.addmm(bs[i][0], k, Ws[i][0], out=ks[i]).relu_()
+            k = ks[i]
+        B = x.shape[0]
+        # d(-mean Q1)/dk_last = -W_last^T / B for every row; back through Q1's hidden layers
+        g = torch.mul(Ws[qlast][0].t().expand(B, -1), -1.0 / B, out=w.q1_g[qlast - 1])
+        g = torch.ops.aten.threshold_backward.grad_input(g, ks[qlast - 1], 0.0, grad_input=g)
+        for i in range(qlast - 1, -1, -1):
+            if i > 0:
+                g = torch.mm(g, Ws[i][0].t(), out=w.q1_g[i - 1])
+                g = torch.ops.aten.threshold_backward.grad_input(g, ks[i - 1], 0.0, grad_input=g)
+            else:
+                g = torch.mm(g, Ws[0][0][self.n_in:].t(), out=w.g_pi)  # dL/dpi (B, A)
+        if self.actor_extra_loss is not None:
+            with torch.enable_grad():
+                p = pi.detach().clone().requires_grad_(True)
+                extra = self.actor_extra_loss(x, p)
+                if extra.requires_grad:  # a constant (HRAC before its network is trained) adds nothing
+                    (ge,) = torch.autograd.grad(extra, p, allow_unused=True)
+                    if ge is not None:
+                        g = g.add_(ge)
+        # through pi = max_action * tanh(z): dz = dpi * max_action * (1 - tanh^2)
+        g = torch.addcmul(g, g, t * t, value=-1.0, out=w.actor_g[last]).mul_(self.max_action)
+        for i in range(last, -1, -1):
+            lin = lins[i]
+            h_in = hs[i - 1] if i > 0 else x
+            torch.mm(g.t(), h_in, out=lin.weight.grad)
+            torch.sum(g, dim=0, out=lin.bias.grad)
+            if i > 0:
+                g = torch.mm(g, lin.weight, out=w.actor_g[i - 1])
+                g = torch.ops.aten.threshold_backward.grad_input(g, hs[i - 1], 0.0, grad_input=g)
+        self.actor_opt.step()
+
+    def update_autograd(self, b) -> None:
+        """The same TD3 step through autograd: the reference for the hand-written gradients."""
         x, a, r, x2, done = b["x"], b["a"], b["r"], b["x2"], b["done"]
         cfg = self.cfg
         with torch.no_grad():
@@ -195,8 +336,9 @@ class TD3:
         y2 = y.unsqueeze(0).expand_as(q)
         loss = F.smooth_l1_loss(q, y2) if cfg.critic_loss == "huber" else F.mse_loss(q, y2)
         loss = loss * 2.0  # the sum of the two heads' mean losses, as in TD3
-        self.critic_opt.zero_grad(set_to_none=True)
-        loss.backward()
+        grads = torch.autograd.grad(loss, self.critic_params)
+        for p, g in zip(self.critic_params, grads):
+            p.grad.copy_(g)
         self.critic_opt.step()
         self.total_updates += 1
         self._last_loss = loss.detach()
@@ -209,6 +351,7 @@ class TD3:
         return float(self._last_loss)
 
     def update_actor(self, x: torch.Tensor, extra_loss=None) -> None:
+        """The actor's step through autograd (reference for `_actor_step`)."""
         pi = self.actor(x)
         q1 = self.critic(torch.cat([x, pi], dim=1), heads=1)
         loss = -q1.float().mean()
@@ -216,7 +359,7 @@ class TD3:
             loss = loss + extra_loss(x, pi)
         grads = torch.autograd.grad(loss, self.actor_params)
         for p, g in zip(self.actor_params, grads):
-            p.grad = g
+            p.grad.copy_(g)
         self.actor_opt.step()
 
     # ----------------------------------------------------------------------------- state

@@ -74,6 +74,13 @@ class Trainer:
     def __init__(self, cfg: Config, out, progress: bool = True, tensorboard: bool = True):
         self.cfg, self.run = cfg, RunDir(out)
         seed = cfg.run.seed
+        if cfg.run.flush_denormal:
+            # Adam's moments of units whose gradient is zero (dead ReLUs) decay geometrically into
+            # subnormal floats, which x86 computes ~30x slower: unflushed, the fused Adam step
+            # alone took 0.9 ms instead of 0.25 ms after a few thousand Ant Maze steps. Set before
+            # torch starts its worker threads, which inherit the setting. reach's bounds stay
+            # sound under flushing (reach/rounding.py counts one smallest normal per operation).
+            torch.set_flush_denormal(True)
         torch.set_num_threads(cfg.run.threads)
         torch.manual_seed(seed)
         self.env = gym.make(cfg.run.env_id)

@@ -35,4 +35,9 @@ def _seed_global_generators():
 
     torch.manual_seed(0)
     np.random.seed(0)
+    threads = torch.get_num_threads()
     yield
+    # star's Trainer flushes subnormals (run.flush_denormal) and sets the thread count: the next
+    # test starts with the process defaults again
+    torch.set_flush_denormal(False)
+    torch.set_num_threads(threads)

@@ -102,3 +102,23 @@ def test_large_batches_are_sound_and_match_single_boxes(scale, dead, dtype):
             scale_i = 1 + out.upper[i].abs().max()
             assert torch.allclose(one.lower, out.lower[i], rtol=tol, atol=tol * scale_i), (name, i)
             assert torch.allclose(one.upper, out.upper[i], rtol=tol, atol=tol * scale_i), (name, i)
+
+
+@pytest.mark.parametrize("flush", [False, True], ids=["subnormals", "flush-to-zero"])
+@pytest.mark.parametrize("scale", [1e-39, 1e-310], ids=["float32-subnormal", "float64-subnormal"])
+def test_sound_where_values_underflow_with_and_without_flush_to_zero(scale, flush):
+    """Weights, biases and layer outputs in the subnormal range of float32 (1e-39) or float64
+    (1e-310), products underflowing. star's training flushes subnormals to zero (run.flush_denormal): the
+    bounds, computed and checked under that setting, still hold (one smallest normal per
+    operation in reach/rounding.py)."""
+    net = random_network([4, 16, 16, 16, 3], seed=5, scale=scale)
+    box = Box(torch.full((4,), -1.0, dtype=torch.float64), torch.full((4,), 1.5, dtype=torch.float64))
+    try:
+        torch.set_flush_denormal(flush)
+        pts = candidate_points(net, box, samples=256, pgd_starts=2, pgd_steps=8, seed=0)
+        for name, opts in DOMAINS:
+            for dtype in (torch.float64, torch.float32):
+                r = check_sound(net, box, name, sound=True, dtype=dtype, points=pts, **opts)
+                assert r.ok, f"{r} ({name} {opts}, flush {flush})"
+    finally:
+        torch.set_flush_denormal(False)

@@ -45,3 +45,50 @@ def test_td3_learns_a_one_step_bandit():
     for _ in range(600):
         t.update()
     assert abs(t.act(np.array([0.0]))[0] - 0.5) < 0.15
+
+
+def _filled(cfg, n_in=5, n_act=2, seed=0):
+    t = TD3(n_in, n_act, torch.tensor([1.0, 2.0])[:n_act], cfg, seed=seed)
+    rng = np.random.default_rng(seed)
+    for _ in range(3 * cfg.batch_size):
+        t.buffer.add(x=rng.normal(size=n_in), a=rng.uniform(-1, 1, n_act), r=rng.normal(size=1),
+                     x2=rng.normal(size=n_in), done=[float(rng.random() < 0.1)])
+    return t
+
+
+import copy  # noqa: E402
+
+import pytest  # noqa: E402
+
+
+@pytest.mark.parametrize("hidden,loss,extra", [((16, 12), "mse", False), ((9,), "huber", False),
+                                               ((8, 7, 6), "mse", True)])
+def test_hand_written_gradients_equal_autograd(hidden, loss, extra):
+    """The update's hand-written chain rule gives autograd's gradients, for the critic (both
+    heads) and the actor (through Q1, tanh and max_action, plus an extra loss on pi as HRAC's)."""
+    cfg = TD3Config(hidden=hidden, batch_size=32, buffer_size=500, critic_loss=loss)
+    manual = _filled(cfg)
+    manual.actor_extra_loss = (lambda x, pi: (pi ** 2).sum(1).mean() + (x[:, :1] * pi[:, :1]).mean()) if extra else None
+    ref = copy.deepcopy(manual)
+    for q in ref._online:  # deepcopy drops .grad
+        q.grad = torch.zeros_like(q)
+    for step in range(3):  # later steps compare after the targets and optimisers moved
+        batch = {k: v.clone() for k, v in manual.buffer.sample().items()}
+        torch.manual_seed(step)
+        manual.update(batch)
+        torch.manual_seed(step)
+        ref.update_autograd(batch)
+        for (name, p), q in zip([*manual.actor.named_parameters(), *manual.critic.named_parameters()],
+                                [*ref.actor.parameters(), *ref.critic.parameters()]):
+            scale = q.grad.abs().max().item() + 1e-12
+            assert torch.allclose(p.grad, q.grad, rtol=1e-4, atol=1e-5 * scale), (step, name)
+            assert torch.allclose(p, q, rtol=1e-4, atol=1e-5), (step, name)
+        assert abs(manual.last_critic_loss - ref.last_critic_loss) <= 1e-5 * (1 + abs(ref.last_critic_loss))
+
+
+def test_update_refuses_a_batch_of_another_size():
+    cfg = TD3Config(hidden=(8,), batch_size=16, buffer_size=100)
+    t = _filled(cfg)
+    b = {k: v[:5] for k, v in t.buffer.sample().items()}
+    with pytest.raises(ValueError, match="5 rows"):
+        t.update(b)
