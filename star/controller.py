@@ -50,6 +50,7 @@ class Controller:
         for _ in range(max(1, int(self.cfg.updates_per_step))):
             self.td3.update()
 
-    def policy_batch(self, x: torch.Tensor) -> torch.Tensor:
-        """The deterministic actions for inputs x (..., obs_dim + d), for the off-policy correction."""
-        return self.td3.act_batch(x)
+    def policy_batch(self, x: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """The deterministic actions for inputs x (N, obs_dim + d), for the off-policy correction;
+        `dtype` other than float32 computes them in that precision (ranking only)."""
+        return self.td3.actor.forward_low_precision(x, dtype)

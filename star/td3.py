@@ -61,6 +61,28 @@ class Actor(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.max_action * torch.tanh(self.net(x))
 
+    @torch.no_grad()
+    def forward_low_precision(self, x: torch.Tensor, dtype: torch.dtype = torch.bfloat16) -> torch.Tensor:
+        """The same function with the weights and activations in `dtype` (bfloat16: the AMX
+        matrix units of recent x86 CPUs), output float32. For ranking many inputs (the Tutor's
+        off-policy correction scores 12,800 per update), not for training.
+
+        ReLU on bfloat16 is one integer clamp of the bits: a value is negative exactly when its
+        sign bit, the int16's, is set (torch's bfloat16 relu is ~4x slower here; a NaN with the
+        sign bit set becomes 0 instead of NaN)."""
+        if dtype == torch.float32:
+            return self(x)
+        lins = [m for m in self.net if isinstance(m, nn.Linear)]
+        h = x.to(dtype)
+        for i, lin in enumerate(lins):
+            h = torch.addmm(lin.bias.to(dtype), h, lin.weight.to(dtype).t())
+            if i < len(lins) - 1:
+                if dtype == torch.bfloat16:
+                    h.view(torch.int16).clamp_min_(0)
+                else:
+                    h.relu_()
+        return self.max_action * torch.tanh(h.float())
+
 
 class TwinCritic(nn.Module):
     """Q1 and Q2 as one stacked MLP: weights (2, n_in, n_out), output (2, B, 1)."""

@@ -91,15 +91,9 @@ class Tutor:
             self.td3.update(b)
 
     def _scorer(self, controller):
-        """The Controller's policy for scoring candidates; in bfloat16 autocast by default (on CPUs
-        with AMX the pass is ~3x faster; it only ranks candidates, it trains nothing)."""
-        if self.score_dtype == torch.float32:
-            return controller.policy_batch
-
-        def policy(x):
-            with torch.autocast("cpu", dtype=self.score_dtype):
-                return controller.policy_batch(x).float()
-        return policy
+        """The Controller's policy for scoring candidates; in bfloat16 by default (on CPUs with
+        AMX the pass is several times faster; it only ranks candidates, it trains nothing)."""
+        return lambda x: controller.policy_batch(x, self.score_dtype)
 
     def state_dict(self) -> dict:
         return {"td3": self.td3.state_dict(), "gen": self.gen.get_state()}

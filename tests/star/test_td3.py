@@ -92,3 +92,21 @@ def test_update_refuses_a_batch_of_another_size():
     b = {k: v[:5] for k, v in t.buffer.sample().items()}
     with pytest.raises(ValueError, match="5 rows"):
         t.update(b)
+
+
+def test_low_precision_forward_matches_the_actor():
+    """The correction's scoring pass: exact in float32; in bfloat16 (integer-clamp ReLU) within
+    bfloat16's rounding of the float32 actor, and ReLU really cuts negatives (a net whose hidden
+    pre-activations are all negative outputs tanh(bias))."""
+    from star.td3 import Actor
+    torch.manual_seed(0)
+    a = Actor(6, 3, (32, 32), torch.tensor([1.0, 2.0, 0.5]))
+    x = torch.randn(500, 6)
+    assert torch.equal(a.forward_low_precision(x, torch.float32), a(x))
+    y = a.forward_low_precision(x, torch.bfloat16)
+    assert y.dtype == torch.float32
+    assert (y - a(x)).abs().max() <= 0.03 * 2.0
+    with torch.no_grad():
+        a.net[0].bias.fill_(-100.0)  # every first-layer unit dead for |x| < ~10
+    expect = a.max_action * torch.tanh(a.net[4].bias + a.net[4].weight @ torch.relu(a.net[2].bias))
+    assert torch.allclose(a.forward_low_precision(x, torch.bfloat16), expect.expand(500, 3), atol=0.02)
