@@ -76,6 +76,7 @@ class ForwardModelConfig:
     lr: float = 1e-3
     batch_size: int = 64
     epochs: int = 5
+    min_updates: int = 0              # Adam steps per training round at least (whole epochs; 0: epochs only)
     min_pair_steps: int = 5000        # Commander steps on a pair before it is modelled
     max_samples_per_pair: int = 2048  # the most recent transitions of a pair used per episode
     stability_window: int = 10
@@ -307,6 +308,7 @@ SOURCES: dict[str, str] = {
     "commander.buffer_size": "paper App. C.1",
     "forward_model.hidden": "paper App. C.3", "forward_model.lr": T2,
     "forward_model.batch_size": T2, "forward_model.epochs": T2, "forward_model.min_pair_steps": T2,
+    "forward_model.min_updates": "ours (0: the paper's epochs alone)",
     "forward_model.stability_window": "paper App. B", "forward_model.stability": "paper App. B",
     "refine.domain": "paper Sec. 3.2 (Ai2, zonotopes)", "refine.tau1": T3, "refine.tau2": T3,
     "refine.min_volume_ratio": T3, "refine.split": "reference code (ReluVal smear)",
@@ -338,6 +340,8 @@ _POINT = {
     "forward_model.min_pair_steps": (50, _POINT_SRC),
     "forward_model.stability_sigma": (25.0, _POINT_SRC + "; RMS error under the success radius 5"),
     "forward_model.epochs": (3, _POINT_SRC),
+    "forward_model.min_updates": (240, "ours: point twin; the paper's 3-5 epochs at batch 64 over its >= 5000 "
+                                  "transitions per pair are >= 235 Adam steps a round, the twin's 50 give 3"),
     "commander.epsilon_decay": (0.995, _POINT_SRC),
     "commander.lr": (0.1, _POINT_SRC),
     "hrac.train_every": (5000, _POINT_SRC),

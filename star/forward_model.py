@@ -95,11 +95,15 @@ class ForwardModel:
         return y.numpy()
 
     def train(self, x: np.ndarray, y: np.ndarray) -> float:
-        """`epochs` passes of minibatch Adam over (x (n, 3d), y (n, d)); returns the last epoch's mean loss."""
+        """`epochs` passes of minibatch Adam over (x (n, 3d), y (n, d)), more passes if that is
+        fewer than `min_updates` Adam steps; returns the last epoch's mean loss."""
         xs = (torch.as_tensor(x, dtype=torch.float32) - self.in_mean) / self.in_scale
         ys = (torch.as_tensor(y, dtype=torch.float32) - self.mean) / self.scale
         n, bs, last = len(xs), self.cfg.batch_size, float("nan")
-        for _ in range(self.cfg.epochs):
+        # The paper's epochs are over >= 5000 transitions per pair (hundreds of steps); with a
+        # small `min_pair_steps` an epoch is a few steps and F_k would barely move.
+        epochs = max(self.cfg.epochs, -(-self.cfg.min_updates // -(-n // bs)))
+        for _ in range(epochs):
             perm = torch.randperm(n, generator=self.gen)
             tot = 0.0
             for a in range(0, n, bs):
