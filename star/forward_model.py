@@ -6,9 +6,13 @@ Inputs and outputs are normalised by the psi box inside training; `to_network()`
 normalisation into the first and last layers, so the saved `reach.Network` is exactly the
 function F_k on raw psi coordinates: (3d) -> (d), as `verify` expects.
 
-The stability test (paper App. B): for each pair, the model's MSE on that pair's data after each
-training round is kept; the pair is stable when the last `window` errors are all below sigma
-(`stability="code"`: when the last decrease of the error is under 1e-3).
+The stability test (paper App. B, "every time the transition (G_i, G_j) is explored, the error
+is evaluated and stored"): once a pair is modelled, each of its transitions is predicted by F_k
+as it stood when the transition was explored (before the episode's training round) and that
+error is kept; the pair is stable when the last `window` errors are all below sigma. A policy
+that still changes makes fresh transitions hard to predict, which is what the test is for.
+`stability="code"`: the model's MSE on the pair's data after each round is kept, and the pair is
+stable when its last decrease is under 1e-3.
 """
 from __future__ import annotations
 
@@ -117,11 +121,16 @@ class ForwardModel:
         self.trained = True
         return last
 
-    def error(self, x: np.ndarray, y: np.ndarray) -> float:
-        """MSE in raw psi units of the prediction on (x, y)."""
+    def transition_errors(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """(n,) squared error of each prediction on (x, y), averaged over the d coordinates
+        (raw psi units^2: the MSE of one transition)."""
         d = self.d
         pred = self.predict(x[:, :d], x[:, d:2 * d], x[:, 2 * d:])
-        return float(((pred - y) ** 2).mean())
+        return ((pred - y) ** 2).mean(-1)
+
+    def error(self, x: np.ndarray, y: np.ndarray) -> float:
+        """MSE in raw psi units of the prediction on (x, y)."""
+        return float(self.transition_errors(x, y).mean())
 
     # ----------------------------------------------------------------------------- stability
     def record_error(self, key: tuple[int, int], err: float) -> None:

@@ -82,6 +82,7 @@ class HierarchicalAgent:
         self.tut = None     # pending Tutor decision
         self.subgoal = None  # absolute psi target of the Controller
         self.ctrl_dist = []  # the Controller's distance to its subgoal, per step
+        self.episode_rows: list[int] = []  # store rows written in this episode
 
     def _goal_box(self) -> int:
         p = np.array((self.spec.low + self.spec.high) / 2)
@@ -179,6 +180,7 @@ class HierarchicalAgent:
         self.commander.decay_epsilon()
         if cmd["n"] == self.k:
             j = cmd["target"]
+            self.episode_rows.append(self.store.ptr)
             self.store.add(cmd["psi"], self.partition.lowers[j], self.partition.uppers[j], psi,
                            int(self.partition.uids[j]), cmd["start"])
 
@@ -197,8 +199,10 @@ class HierarchicalAgent:
 
     # ----------------------------------------------------------------------------- refinement
     def _refine(self) -> dict:
-        """Train F_k on the visited pairs with enough data, record their errors, and refine on
-        the stable ones (paper Algorithm 1, lines after the episode)."""
+        """Record the errors of F_k on this episode's transitions of the visited pairs with enough
+        data, train F_k on those pairs, and refine on the stable ones (paper Algorithm 1, lines
+        after the episode; App. B). Returns this episode's counts of ready, stable, analysed
+        pairs and splits."""
         t0 = time.perf_counter()
         fmc, p = self.cfg.forward_model, self.partition
         pairs = list(dict.fromkeys(self.edges))  # visited, in order, without repeats
@@ -208,24 +212,29 @@ class HierarchicalAgent:
             if len(rows) >= fmc.min_pair_steps:
                 ready.append((i, j, self.store.recent(rows, fmc.max_samples_per_pair)))
         if not ready:
-            return {}
+            return {"ready": 0, "stable": 0, "analysed": 0, "splits": 0}
+        st, fm = self.store, self.fm
+        keys = [(int(p.uids[i]), int(p.uids[j])) for i, j, _ in ready]
+        if fm.cfg.stability == "paper" and fm.trained:
+            # The errors of this episode's transitions of each pair, predicted before training on them.
+            new = np.asarray(self.episode_rows, dtype=np.int64)
+            for (i, j, _), key in zip(ready, keys):
+                r = new[(st.start[new] == i) & (st.target_uid[new] == p.uids[j])]
+                for e in fm.transition_errors(np.concatenate([st.psi[r], st.target[r]], 1), st.psi_next[r]):
+                    fm.record_error(key, float(e))
         rows = np.concatenate([r for *_, r in ready])
-        st = self.store
-        x = np.concatenate([st.psi[rows], st.target[rows]], 1)
-        self.fm.train(x, st.psi_next[rows])
-        stable = []
-        for i, j, r in ready:
-            key = (int(p.uids[i]), int(p.uids[j]))
-            self.fm.record_error(key, self.fm.error(np.concatenate([st.psi[r], st.target[r]], 1), st.psi_next[r]))
-            if self.fm.is_stable(key):
-                stable.append((i, j))
+        fm.train(np.concatenate([st.psi[rows], st.target[rows]], 1), st.psi_next[rows])
+        if fm.cfg.stability == "code":
+            for (_, _, r), key in zip(ready, keys):
+                fm.record_error(key, fm.error(np.concatenate([st.psi[r], st.target[r]], 1), st.psi_next[r]))
+        stable = [(i, j) for (i, j, _), key in zip(ready, keys) if fm.is_stable(key)]
         t1 = time.perf_counter()
         self.timers["forward_model"] += t1 - t0
         results = refine(self.fm, p, self.commander, self.store, stable, self.cfg.refine) if stable else []
         self.timers["refine"] += time.perf_counter() - t1
         n_split = sum(bool(r.children) for r in results)
         self.refinements += n_split
-        return {"analysed": len(results), "splits": n_split}
+        return {"ready": len(ready), "stable": len(stable), "analysed": len(results), "splits": n_split}
 
     # ----------------------------------------------------------------------------- state
     def partition_size(self) -> int:
