@@ -85,7 +85,8 @@ class RunDir:
         if not rows:
             return
         out = io.StringIO()
-        w = csv.DictWriter(out, fieldnames=list(rows[0]))
+        # The union of the rows' columns: a run resumed from an older checkpoint gains new ones.
+        w = csv.DictWriter(out, fieldnames=list(dict.fromkeys(k for r in rows for k in r)), restval="nan")
         w.writeheader()
         w.writerows(rows)
         atomic_write_text(self / "log.csv", out.getvalue())

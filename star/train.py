@@ -89,6 +89,7 @@ class Trainer:
         self.progress = Progress(cfg.run.steps, progress)
         self.tb = _tensorboard(self.run.path) if tensorboard else None
         self.ep_stats: list[float] = []
+        self.refined = {"analysed_pairs": 0, "splits": 0}  # cumulative, from end_episode's stats
 
     # ----------------------------------------------------------------------------- resume
     @classmethod
@@ -107,7 +108,8 @@ class Trainer:
                 "next_eval": self.next_eval, "next_ckpt": self.next_ckpt, "rows": list(self.rows),
                 "last_success": self.last_success, "wall": self.wall + time.perf_counter() - self._t0,
                 "env_rng": self.env.unwrapped.np_random.bit_generator.state, "torch_rng": torch.get_rng_state(),
-                "obs": self.obs, "task_goal": self.agent.task_goal, "ep_stats": list(self.ep_stats)}
+                "obs": self.obs, "task_goal": self.agent.task_goal, "ep_stats": list(self.ep_stats),
+                "refined": dict(self.refined)}
 
     def load_state_dict(self, s: dict) -> None:
         self.agent.load_state_dict(s["agent"])
@@ -123,6 +125,7 @@ class Trainer:
             raise RuntimeError("resume: the env did not reproduce the checkpointed episode start")
         self.agent.reset(self.obs, info)
         self.ep_stats = s["ep_stats"]
+        self.refined = dict(s.get("refined", self.refined))  # absent in older checkpoints
 
     # ----------------------------------------------------------------------------- loop
     def learn(self) -> "Trainer":
@@ -139,6 +142,8 @@ class Trainer:
             if term or trunc:
                 stats = agent.end_episode(nxt, learn=True)
                 self.ep_stats.append(stats["ctrl_dist"])
+                self.refined["analysed_pairs"] += stats.get("analysed", 0)
+                self.refined["splits"] += stats.get("splits", 0)
                 self.episode += 1
                 if self.step >= self.next_eval or self.step >= cfg.run.steps:
                     self._evaluate()
@@ -167,7 +172,7 @@ class Trainer:
                "eval_distance": dist, "ctrl_dist": float(np.mean(self.ep_stats[-10:])) if self.ep_stats else float("nan"),
                "boxes": agent.partition_size(), "epsilon": getattr(getattr(agent, "commander", None), "epsilon", float("nan")),
                "refine_s": tm["refine"], "forward_model_s": tm["forward_model"], "commander_s": tm["commander"],
-               "eval_s": time.perf_counter() - t0}
+               "eval_s": time.perf_counter() - t0, **self.refined}
         self.rows.append(row)
         self.run.write_log(self.rows)
         self.run.save_artifacts(agent, seqs)
