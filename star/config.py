@@ -80,7 +80,7 @@ class ForwardModelConfig:
     min_pair_steps: int = 5000        # Commander steps on a pair before it is modelled
     max_samples_per_pair: int = 2048  # the most recent transitions of a pair used per episode
     stability_window: int = 10
-    stability_sigma: float = 1.0      # MSE threshold (psi units^2); not given in the paper
+    stability_sigma: float = 1.0      # per-transition MSE threshold (psi units^2); not given in the paper
     stability: str = "paper"          # "paper": last `window` errors < sigma | "code": last decrease < 1e-3
 
 
@@ -338,7 +338,8 @@ _POINT = {
     "run.eval_every": (5000, _POINT_SRC),
     "run.start_steps": (2000, _POINT_SRC),
     "forward_model.min_pair_steps": (50, _POINT_SRC),
-    "forward_model.stability_sigma": (25.0, _POINT_SRC + "; RMS error under the success radius 5"),
+    "forward_model.stability_sigma": (25.0, _POINT_SRC + "; a transition's squared error per coordinate "
+                                      "under 25, i.e. RMS 5 per coordinate (the success radius), 5 sqrt(d) in norm"),
     "forward_model.epochs": (3, _POINT_SRC),
     "forward_model.min_updates": (240, "ours: point twin; the paper's 3-5 epochs at batch 64 over its >= 5000 "
                                   "transitions per pair are >= 235 Adam steps a round, the twin's 50 give 3"),
