@@ -1,9 +1,9 @@
 """Env steps/s of STAR, GARA, HIRO and HRAC on AntMaze-v0 with the paper's network sizes, and
 where the time goes (refinement, Commander, forward model; a cProfile of STAR).
 
-    python3 benchmarks/bench_star_throughput.py --steps 20000 [--algos star,hiro] [--out DIR]
+    python3 benchmarks/bench_star_throughput.py --steps 20000 [--algos star,hiro] [--threads 2] [--out DIR] [--tag T]
 
-Each algorithm runs in this process one after the other (1 torch thread), evaluation off, with
+Each algorithm runs in this process one after the other (`--threads` torch threads, default 1), evaluation off, with
 the paper's per-env config. The machine is shared: figures are noisy, so CPU seconds of this
 process are reported beside wall time (steps per CPU-second is what a quiet core would give).
 """
@@ -24,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from star.config import Config  # noqa: E402
 from star.train import Trainer  # noqa: E402
+from reach.files import atomic_write_text  # noqa: E402
 
 
 def run(algo: str, env: str, steps: int, profile: bool, threads: int = 1):
@@ -52,16 +53,30 @@ def run(algo: str, env: str, steps: int, profile: bool, threads: int = 1):
     return out
 
 
+def table(rows) -> str:
+    head = "| algo | steps | threads | wall s | env steps/s | CPU s | Commander share | refinement share |"
+    lines = [head, "|" + "---|" * 8]
+    for r in rows:
+        cmd = f"{100 * r['commander_share']:.2f} %" if r["algo"] in ("star", "gara") else "-"
+        ref = f"{100 * r['refine_share']:.2f} %" if r["algo"] in ("star", "gara") else "-"
+        lines.append(f"| {r['algo']} | {r['steps']} | {r['threads']} | {r['wall_s']} | {r['steps_per_s']} | "
+                     f"{r['cpu_s']} | {cmd} | {ref} |")
+    return "\n".join(lines)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=20_000)
     ap.add_argument("--env", default="AntMaze-v0")
     ap.add_argument("--algos", default="star,gara,hiro,hrac")
     ap.add_argument("--profile", action="store_true", help="cProfile the STAR run")
-    ap.add_argument("--out", default="benchmarks/results")
+    ap.add_argument("--out", default="benchmarks/results", help="a directory (the JSON's name says env and tag)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--tag", default="")
     a = ap.parse_args()
+    out = Path(a.out)
+    if out.suffix == ".json" or out.is_file():
+        ap.error(f"--out is a directory, got the file name {a.out!r}; name the file with --tag")
     res = []
     for algo in a.algos.split(","):
         r = run(algo, a.env, a.steps, a.profile and algo == "star", a.threads)
@@ -69,8 +84,11 @@ def main():
         print(json.dumps({k: v for k, v in r.items() if k != "profile"}), flush=True)
         if "profile" in r:
             print(r["profile"], flush=True)
-    Path(a.out).mkdir(parents=True, exist_ok=True)
-    (Path(a.out) / f"throughput_{a.env}{a.tag}.json").write_text(json.dumps(res, indent=1))
+    print(table(res))
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"throughput_{a.env}{a.tag}.json"
+    atomic_write_text(path, json.dumps(res, indent=1))
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":
