@@ -1,23 +1,60 @@
-"""Print a markdown table of success at given steps for the runs under a folder (log.csv)."""
+"""Print markdown tables of the runs under a folder (their log.csv): success at given steps, the
+mean success over every evaluation from a step on (one evaluation is all-or-nothing on the point
+twins, so this is the steadier figure), and the refinement activity at the end of each run
+(boxes, analysed pairs, splits).
+
+    python3 benchmarks/star_table.py runs/learning 5000,10000,15000,20000 [--late-from 15000] [EXTRA_RUN_DIR ...]
+"""
+import argparse
 import csv
+import json
 import sys
 from collections import defaultdict
 from pathlib import Path
 
-root = Path(sys.argv[1])
-steps = [int(s) for s in (sys.argv[2] if len(sys.argv) > 2 else "5000,10000,15000,20000").split(",")]
-extra = [Path(p) for p in sys.argv[3:]]
-groups = defaultdict(list)
-for log in sorted(list(root.glob("*/log.csv")) + [p / "log.csv" for p in extra]):
-    import json
-    cfg = json.loads((log.parent / "config.json").read_text())["config"]["run"]
-    rows = {int(float(r["step"])): float(r["success"]) for r in csv.DictReader(open(log))}
-    groups[(cfg["env_id"], cfg["algo"])].append((cfg["seed"], rows))
-print("| env | algo | seeds | " + " | ".join(f"{s // 1000}k" for s in steps) + " |")
-print("|---|---|---|" + "---|" * len(steps))
-for (env, algo), runs in sorted(groups.items()):
-    cells = []
-    for s in steps:
-        v = [r[s] for _, r in runs if s in r]
-        cells.append(" ".join(f"{x:.1f}" for x in v) if v else "-")
-    print(f"| {env} | {algo.upper()} | {','.join(str(sd) for sd, _ in runs)} | " + " | ".join(cells) + " |")
+
+def main(argv):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("root")
+    ap.add_argument("steps", nargs="?", default="5000,10000,15000,20000")
+    ap.add_argument("extra", nargs="*", help="more run directories")
+    ap.add_argument("--late-from", type=int, default=None, help="mean success over evaluations at >= this step")
+    a = ap.parse_args(argv)
+    root, extra = Path(a.root), [Path(p) for p in a.extra]
+    steps = [int(s) for s in a.steps.split(",")]
+    late_from = a.late_from if a.late_from is not None else steps[len(steps) // 2]
+    groups = defaultdict(list)
+    for log in sorted(list(root.glob("*/log.csv")) + [p / "log.csv" for p in extra]):
+        cfg = json.loads((log.parent / "config.json").read_text())["config"]["run"]
+        rows = list(csv.DictReader(open(log)))
+        success = {int(float(r["step"])): float(r["success"]) for r in rows}
+        groups[(cfg["env_id"], cfg["algo"])].append((cfg["seed"], success, rows[-1] if rows else {}))
+    print("| env | algo | seeds | " + " | ".join(f"{s // 1000}k" for s in steps) + " |")
+    print("|---|---|---|" + "---|" * len(steps))
+    for (env, algo), runs in sorted(groups.items()):
+        cells = []
+        for s in steps:
+            v = [r[s] for _, r, _ in runs if s in r]
+            cells.append(" ".join(f"{x:.1f}" for x in v) if v else "-")
+        print(f"| {env} | {algo.upper()} | {','.join(str(sd) for sd, _, _ in runs)} | " + " | ".join(cells) + " |")
+    print()
+    print(f"| env | algo | mean success over evaluations from {late_from // 1000}k on, per seed | mean over seeds |")
+    print("|---|---|---|---|")
+    for (env, algo), runs in sorted(groups.items()):
+        per = []
+        for _, r, _ in runs:
+            late = [v for s, v in r.items() if s >= late_from]
+            per.append(sum(late) / len(late) if late else float("nan"))
+        print(f"| {env} | {algo.upper()} | {' '.join(f'{x:.2f}' for x in per)} | {sum(per) / len(per):.2f} |")
+    print()
+    print("| env | algo | seed | last step | boxes | analysed pairs | splits |")
+    print("|---|---|---|---|---|---|---|")
+    for (env, algo), runs in sorted(groups.items()):
+        for seed, _, last in runs:
+            if algo in ("star", "gara"):
+                print(f"| {env} | {algo.upper()} | {seed} | {int(float(last.get('step', 0)))} | {last.get('boxes', '-')} | "
+                      f"{last.get('analysed_pairs', '-') or '-'} | {last.get('splits', '-') or '-'} |")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
