@@ -18,24 +18,45 @@ from .run import RunDir, RunDirError  # noqa: E402
 __all__ = ["plot_runs", "learning_curves", "figure3"]
 
 
+# The rows of the learning-curve figure: log.csv column, axis label, whether it is a rate in [0, 1].
+CURVES = [("success", "success (eval goal)", True),
+          ("ctrl_dist", "Controller distance\nto its subgoals", False),
+          ("boxes", "partition size (boxes)", False)]
+
+
 def learning_curves(runs: list[RunDir], out: Path) -> Path:
+    """Mean and spread (one standard deviation) over seeds, per env and algorithm, of the success
+    on the evaluation goal, the Controller's distance to its subgoals (the low level's progress,
+    visible long before success on the ant) and the partition size (refinement)."""
     groups = defaultdict(list)
     for r in runs:
         cfg = r.read_config()
         groups[(cfg.run.env_id, cfg.run.algo)].append(r.read_log())
     envs_ = sorted({e for e, _ in groups})
-    fig, axes = plt.subplots(1, len(envs_), figsize=(5 * len(envs_), 3.6), squeeze=False)
-    for ax, env in zip(axes[0], envs_):
-        for (e, algo), logs in sorted(groups.items()):
-            if e != env:
-                continue
-            grid = np.unique(np.concatenate([[row["step"] for row in log] for log in logs]))
-            ys = np.stack([np.interp(grid, [r["step"] for r in log], [r["success"] for r in log]) for log in logs])
-            m, s = ys.mean(0), ys.std(0)
-            ax.plot(grid, m, label=f"{algo.upper()} (n={len(logs)})")
-            ax.fill_between(grid, np.clip(m - s, 0, 1), np.clip(m + s, 0, 1), alpha=0.25)
-        ax.set(title=env, xlabel="env steps", ylabel="success (eval goal)", ylim=(-0.02, 1.02))
-        ax.legend(loc="upper left", fontsize=8)
+    rows = [c for c in CURVES if any(c[0] in log[0] for logs in groups.values() for log in logs if log)]
+    color = {a: f"C{i}" for i, a in enumerate(sorted({a for _, a in groups}))}  # one colour per algorithm
+    fig, axes = plt.subplots(len(rows), len(envs_), figsize=(5 * len(envs_), 2.6 * len(rows) + 0.6),
+                             squeeze=False, sharex="col")
+    for col, env in enumerate(envs_):
+        for row, (key, label, rate) in enumerate(rows):
+            ax = axes[row, col]
+            for (e, algo), logs in sorted(groups.items()):
+                logs = [log for log in logs if log and key in log[0]]
+                if e != env or not logs or (key == "boxes" and algo not in ("star", "gara")):
+                    continue
+                grid = np.unique(np.concatenate([[r["step"] for r in log] for log in logs]))
+                ys = np.stack([np.interp(grid, [r["step"] for r in log], [r[key] for r in log]) for log in logs])
+                m, sd = ys.mean(0), ys.std(0)
+                lo, hi = (np.clip(m - sd, 0, 1), np.clip(m + sd, 0, 1)) if rate else (m - sd, m + sd)
+                ax.plot(grid, m, label=f"{algo.upper()} (n={len(logs)})", color=color[algo])
+                ax.fill_between(grid, lo, hi, alpha=0.25, color=color[algo])
+            ax.set(ylabel=label)
+            if rate:
+                ax.set(ylim=(-0.02, 1.02), title=env)
+            if row == len(rows) - 1:
+                ax.set(xlabel="env steps")
+            if row == 0:
+                ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()
     path = out / "learning_curves.png"
     fig.savefig(path, dpi=110)
