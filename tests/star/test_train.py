@@ -38,11 +38,17 @@ def _controller_distance(controller, n=40, horizon=10, random=False, seed=0):
 
 
 def test_short_training_improves_the_controller_over_random(tmp_path):
-    cfg = _cfg(steps=4000, **{"controller.hidden": (64, 64), "controller.batch_size": 128})
-    tr = Trainer(cfg, tmp_path / "run", progress=False).learn()
-    trained = _controller_distance(tr.agent.controller)
-    random = _controller_distance(tr.agent.controller, random=True)
-    assert trained < 0.6 * random, (trained, random)
+    """4,000 steps on three seeds: every Controller ends closer to its subgoals than a random
+    policy, and on average within 0.6 of the random distance. (One seed alone is a coin flip at
+    this budget: single runs gave ratios from 0.2 to 1.3 across code versions.)"""
+    ratios = []
+    for seed in (0, 1, 2):
+        cfg = _cfg(steps=4000, **{"controller.hidden": (64, 64), "controller.batch_size": 128, "run.seed": seed})
+        tr = Trainer(cfg, tmp_path / f"run{seed}", progress=False, tensorboard=False).learn()
+        trained = _controller_distance(tr.agent.controller)
+        random = _controller_distance(tr.agent.controller, random=True)
+        ratios.append(trained / random)
+    assert max(ratios) < 1.0 and np.mean(ratios) < 0.6, ratios
 
 
 def test_run_directory_holds_what_verify_audits(tmp_path):
