@@ -204,8 +204,7 @@ class TD3:
         self.actor_extra_loss = None  # f(x, pi) -> scalar added to the actor's loss (HRAC)
         self._last_loss = torch.tensor(float("nan"))
         self.actor_layers = [m for m in self.actor.net if isinstance(m, nn.Linear)]
-        for p in self._online:  # written in place by every update (never None, never zeroed)
-            p.grad = torch.zeros_like(p)
+        self._attach_grads()
         self._neg_max_action = -self.max_action
         self._ws = _Workspace(self, cfg.batch_size)
 
@@ -239,6 +238,8 @@ class TD3:
         if x.shape[0] != self.cfg.batch_size:
             raise ValueError(f"TD3.update: a batch of {x.shape[0]} rows; this TD3 is built for batch_size "
                              f"{self.cfg.batch_size}")
+        if self._online[0].grad is None:
+            self._attach_grads()
         w = self._ws
         with torch.no_grad():
             y = self._target_q(x2, r, done, w)
@@ -247,6 +248,12 @@ class TD3:
             if self.total_updates % self.cfg.policy_freq == 0:
                 self._actor_step(x, w)
                 torch._foreach_lerp_(self._target, self._online, self.cfg.tau)
+
+    def _attach_grads(self) -> None:
+        """Gradient tensors written in place by every update (never None, never zeroed); again
+        after a `copy.deepcopy`, which drops `.grad`."""
+        for p in self._online:
+            p.grad = torch.zeros_like(p)
 
     def _target_q(self, x2, r, done, w: "_Workspace") -> torch.Tensor:
         """y = r + gamma (1 - done) min_k Q'_k(x2, clip(pi'(x2) + clipped noise))."""
@@ -358,6 +365,8 @@ class TD3:
         y2 = y.unsqueeze(0).expand_as(q)
         loss = F.smooth_l1_loss(q, y2) if cfg.critic_loss == "huber" else F.mse_loss(q, y2)
         loss = loss * 2.0  # the sum of the two heads' mean losses, as in TD3
+        if self._online[0].grad is None:
+            self._attach_grads()
         grads = torch.autograd.grad(loss, self.critic_params)
         for p, g in zip(self.critic_params, grads):
             p.grad.copy_(g)

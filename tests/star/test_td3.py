@@ -69,9 +69,7 @@ def test_hand_written_gradients_equal_autograd(hidden, loss, extra):
     cfg = TD3Config(hidden=hidden, batch_size=32, buffer_size=500, critic_loss=loss)
     manual = _filled(cfg)
     manual.actor_extra_loss = (lambda x, pi: (pi ** 2).sum(1).mean() + (x[:, :1] * pi[:, :1]).mean()) if extra else None
-    ref = copy.deepcopy(manual)
-    for q in ref._online:  # deepcopy drops .grad
-        q.grad = torch.zeros_like(q)
+    ref = copy.deepcopy(manual)  # drops .grad: the update attaches them again
     for step in range(3):  # later steps compare after the targets and optimisers moved
         batch = {k: v.clone() for k, v in manual.buffer.sample().items()}
         torch.manual_seed(step)
