@@ -56,6 +56,7 @@ class Actor(nn.Module):
     def __init__(self, n_in: int, n_act: int, hidden: tuple[int, ...], max_action):
         super().__init__()
         self.net = mlp(n_in, hidden, n_act)
+        self.linears = [m for m in self.net if isinstance(m, nn.Linear)]
         self.register_buffer("max_action", torch.as_tensor(max_action, dtype=torch.float32).expand(n_act).clone())
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -72,7 +73,7 @@ class Actor(nn.Module):
         sign bit set becomes 0 instead of NaN)."""
         if dtype == torch.float32:
             return self(x)
-        lins = [m for m in self.net if isinstance(m, nn.Linear)]
+        lins = self.linears
         h = x.to(dtype)
         for i, lin in enumerate(lins):
             h = torch.addmm(lin.bias.to(dtype), h, lin.weight.to(dtype).t())
@@ -154,7 +155,6 @@ class _Workspace:
     """The preallocated activations and gradient buffers of one batch size."""
 
     def __init__(self, td3: "TD3", B: int):
-        self.B = B
         hidden, n_in, n_act = td3.cfg.hidden, td3.n_in, td3.n_act
         z = torch.zeros
         self.y = z(B, 1)
@@ -203,7 +203,6 @@ class TD3:
         self.total_updates = 0
         self.actor_extra_loss = None  # f(x, pi) -> scalar added to the actor's loss (HRAC)
         self._last_loss = torch.tensor(float("nan"))
-        self.actor_layers = [m for m in self.actor.net if isinstance(m, nn.Linear)]
         self._attach_grads()
         self._neg_max_action = -self.max_action
         self._ws = _Workspace(self, cfg.batch_size)
@@ -259,12 +258,12 @@ class TD3:
         """y = r + gamma (1 - done) min_k Q'_k(x2, clip(pi'(x2) + clipped noise))."""
         cfg = self.cfg
         self._noise.normal_(0.0, cfg.policy_noise).clamp_(-cfg.noise_clip, cfg.noise_clip)
-        a2 = self.actor_target(x2).add_(self._noise)
+        a2 = self.actor_target(x2).float().add_(self._noise)
         torch.minimum(a2, self.max_action, out=a2)
         torch.maximum(a2, self._neg_max_action, out=a2)
         self._x2a[:, : self.n_in] = x2
         self._x2a[:, self.n_in:] = a2
-        q_next = self.critic_target(self._x2a).amin(dim=0)  # (B, 1)
+        q_next = self.critic_target(self._x2a).amin(dim=0).float()  # (B, 1)
         return torch.addcmul(r, 1.0 - done, q_next, value=cfg.gamma, out=w.y)
 
     def _critic_step(self, x, a, y, w: "_Workspace") -> None:
@@ -301,7 +300,7 @@ class TD3:
     def _actor_step(self, x, w: "_Workspace") -> None:
         """Minimise -mean Q1(x, pi(x)) (+ `actor_extra_loss`) by the chain rule through Q1's
         input: dQ1/da needs Q1's hidden activations, not its last layer's output."""
-        lins, hs = self.actor_layers, w.actor_h
+        lins, hs = self.actor.linears, w.actor_h
         h, last = x, len(lins) - 1
         for i, lin in enumerate(lins):
             torch.addmm(lin.bias, h, lin.weight.t(), out=hs[i])
@@ -352,13 +351,7 @@ class TD3:
         x, a, r, x2, done = b["x"], b["a"], b["r"], b["x2"], b["done"]
         cfg = self.cfg
         with torch.no_grad():
-            self._noise.normal_(0.0, cfg.policy_noise).clamp_(-cfg.noise_clip, cfg.noise_clip)
-            a2 = self.actor_target(x2) + self._noise
-            a2 = torch.maximum(torch.minimum(a2, self.max_action), -self.max_action)
-            self._x2a[:, : self.n_in] = x2
-            self._x2a[:, self.n_in:] = a2.float()
-            q_next = self.critic_target(self._x2a).amin(dim=0).float()  # (B, 1)
-            y = r + cfg.gamma * (1.0 - done) * q_next
+            y = self._target_q(x2, r, done, self._ws)
         self._xa[:, : self.n_in] = x
         self._xa[:, self.n_in:] = a
         q = self.critic(self._xa).float()  # (2, B, 1)

@@ -108,3 +108,15 @@ def test_low_precision_forward_matches_the_actor():
         a.net[0].bias.fill_(-100.0)  # every first-layer unit dead for |x| < ~10
     expect = a.max_action * torch.tanh(a.net[4].bias + a.net[4].weight @ torch.relu(a.net[2].bias))
     assert torch.allclose(a.forward_low_precision(x, torch.bfloat16), expect.expand(500, 3), atol=0.02)
+
+
+def test_bf16_update_goes_through_autograd_and_learns_something():
+    """`bf16=True` takes the autograd step under bfloat16 autocast (the shared target computation
+    casts back to float32): it runs and moves both networks."""
+    cfg = TD3Config(hidden=(16, 16), batch_size=32, buffer_size=500, bf16=True)
+    t = _filled(cfg)
+    before = [p.clone() for p in t._online]
+    for _ in range(3):
+        t.update()
+    assert np.isfinite(t.last_critic_loss)
+    assert all(not torch.equal(p, q) for p, q in zip(t._online, before))
