@@ -76,7 +76,8 @@ class HierarchicalAgent:
     # ----------------------------------------------------------------------------- episode
     def _begin_episode(self) -> None:
         self.t = 0
-        self.goal_sequence: list[int] = []
+        self.goal_sequence: list[int] = []   # the Commander's targets, one per decision
+        self.start_sequence: list[int] = []  # the box holding psi(s) at each decision
         self.edges: list[tuple[int, int]] = []
         self.cmd = None     # pending Commander decision
         self.tut = None     # pending Tutor decision
@@ -113,6 +114,7 @@ class HierarchicalAgent:
         target = self.commander.select(start, gbox, explore)
         self.cmd = {"start": start, "gbox": gbox, "target": target, "psi": psi.copy(), "best": -np.inf, "n": 0}
         self.goal_sequence.append(target)
+        self.start_sequence.append(start)
         self.edges.append((start, target))
         if not self.use_tutor:
             self.subgoal = self.partition.centers()[target]
