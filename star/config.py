@@ -66,7 +66,14 @@ class CommanderConfig:
     reward: str = "paper"             # "paper": max_{x in N(s)} r_ext(x, g*) | "code": best r_ext in window
     goal_conditioned: bool = True     # Q[start, partition of g*, target] (code) | Q[start, target]
     transfer: str = "paper"           # Q-table transfer on a split: "paper" | "code"
-    restrict_exploration: bool = True
+    restrict_exploration: bool = True  # random choices among the boxes known reachable (paper App. C.1)
+    restrict_greedy: bool = True      # greedy choices too: "the Q-values are computed only on goals G_j that
+                                      # G_i is known to reach" (paper App. C.1)
+    avoid_no_reach: bool = True       # with no box known reachable, skip those found unreachable (ours)
+    self_target: str = "goal_box"     # "goal_box": target the box it is in only when that holds g* (code)
+                                      # | "always": any box, its own included
+    goal_box_target: str = "goal"     # the goal's box as target: "goal": the Tutor (GARA's Controller) is
+                                      # sent to g* +- 1 inside it (code) | "centre": its centre (paper Sec. 3.1)
     buffer_size: int = 100_000        # the Commander's transitions, which train F_k
 
 
@@ -94,6 +101,11 @@ class RefineConfig:
     split: str = "smear"
     ratio_denominator: str = "reached"  # tau1 over V(R) (code) | "goal": over V(G_j) (paper text)
     max_boxes: int = 256              # stop refining past this many boxes (ours: bounds the Q-table)
+    split_mode: str = "two"           # "two": G_i -> the part reaching G_j and the rest, each merged to few
+                                      # boxes (paper Sec. 3.2; code merges) | "leaves": every leaf a box
+    min_support: int = 1              # real transitions of the pair that start in the reaching part and end
+                                      # in G_j, needed to split (code)
+    reanalyse: bool = False           # analyse a decided pair again (False: each pair once, as the code)
 
 
 @dataclass
@@ -306,6 +318,10 @@ SOURCES: dict[str, str] = {
     "commander.epsilon_schedule": "reference code (paper: linear)",
     "commander.reward": "paper Sec. 3.1", "commander.goal_conditioned": "reference code",
     "commander.transfer": "paper App. C.2", "commander.restrict_exploration": "paper App. C.1",
+    "commander.restrict_greedy": "paper App. C.1", "commander.avoid_no_reach": "ours",
+    "commander.self_target": "reference code", "commander.goal_box_target": "reference code (paper: centre)",
+    "refine.split_mode": "paper Sec. 3.2 (reaching part and rest; merged as the code does)",
+    "refine.min_support": "reference code", "refine.reanalyse": "reference code (each pair once)",
     "commander.buffer_size": "paper App. C.1",
     "forward_model.hidden": "paper App. C.3", "forward_model.lr": T2,
     "forward_model.batch_size": T2, "forward_model.epochs": T2, "forward_model.min_pair_steps": T2,
