@@ -35,9 +35,10 @@ from .domains import get_domain
 from .network import Network
 from .property import LinearProperty
 
-__all__ = ["check", "CheckResult", "split_by_ratio", "RatioResult", "SPLITS"]
+__all__ = ["check", "CheckResult", "split_by_ratio", "RatioResult", "SPLITS", "RATIO_DENOMINATORS"]
 
 SPLITS = ("longest", "smear", "sb")
+RATIO_DENOMINATORS = ("reached", "goal")  # split_by_ratio's tau1 test: over V(R) or over V(T)
 
 
 @dataclass
@@ -362,10 +363,12 @@ def _subresult(res, idx):
 # ---------------------------------------------------------------------------- the ratio test
 def split_by_ratio(network: Network, input_box: Box, target: Box, domain: str = "zonotope", *,
                    tau1: float = 0.7, tau2: float = 0.01, min_volume_ratio: float = 0.05, max_depth: int = 10,
-                   split: str = "smear", split_dims: Sequence[int] | None = None, **domain_options) -> RatioResult:
+                   split: str = "smear", split_dims: Sequence[int] | None = None, denominator: str = "reached",
+                   **domain_options) -> RatioResult:
     """STAR's refinement: partition `input_box` into leaves labelled by the ratio test on the
     sound output bound R of each leaf against the target T:
-      "reach"     if V(R ∩ T) / V(R) >= tau1  (T.inclusion_ratio(R)),
+      "reach"     if V(R ∩ T) / V(R) >= tau1  (T.inclusion_ratio(R)); with denominator="goal",
+                  V(R ∩ T) / V(T) >= tau1 instead (R.inclusion_ratio(T), as STAR's App. D writes it),
       "no_reach"  if V(R ∩ T) / V(T) <= tau2  (R.inclusion_ratio(T)), tested second,
       otherwise split at the midpoint, unless the leaf is at `max_depth` or halving it would
       take its volume below `min_volume_ratio` of the input box's: then "unknown".
@@ -379,6 +382,9 @@ def split_by_ratio(network: Network, input_box: Box, target: Box, domain: str = 
         raise ValueError(f"split_by_ratio: tau1 and tau2 must be finite numbers, got {tau1} and {tau2}")
     if split not in SPLITS:
         raise ValueError(f"split_by_ratio: unknown split heuristic {split!r}; choose one of {', '.join(SPLITS)}")
+    if denominator not in RATIO_DENOMINATORS:
+        raise ValueError(f"split_by_ratio: unknown denominator {denominator!r}; choose one of "
+                         f"{', '.join(RATIO_DENOMINATORS)}")
     dom = get_domain(domain, sound=True, dtype=torch.float64, **domain_options)
     mask = _split_mask(input_box, split_dims)
     vol_dims = mask if split_dims is not None else input_box.width > 0
@@ -400,8 +406,9 @@ def split_by_ratio(network: Network, input_box: Box, target: Box, domain: str = 
         stats["domain_boxes"] += open_lo.shape[0]
         R = res.output
         T = Box(target.lower.expand_as(R.lower), target.upper.expand_as(R.upper), _check=False)
-        reach = T.inclusion_ratio(R) >= tau1
-        no_reach = ~reach & (R.inclusion_ratio(T) <= tau2)
+        in_target = R.inclusion_ratio(T)  # V(R ∩ T) / V(T)
+        reach = (T.inclusion_ratio(R) if denominator == "reached" else in_target) >= tau1
+        no_reach = ~reach & (in_target <= tau2)
         log_vol = torch.log(open_hi - open_lo)[:, vol_dims].sum(dim=1) - log_w0
         can = mask.any() & (depth < max_depth) & (log_vol - math.log(2) >= log_min - 1e-12)
         split_me = ~reach & ~no_reach & can

@@ -188,6 +188,25 @@ def test_ratio_test_hand_worked_half_target():
     assert sorted(leaves_as_list(r)) == [(0.0, 0.5, "reach"), (0.5, 1.0, "no_reach")]
 
 
+def test_ratio_test_goal_denominator_hand_worked():
+    """y = x on [0, 1], T = [0.5, 2] (V(T) = 1.5). Over V(R) (default) [0.5, 1] lands inside T: reach.
+    Over V(T) (STAR App. D's wording) no leaf can reach: its ratio is its width / 1.5 <= 1/3 < 0.7,
+    so [0.5, 1] is split down to the minimum volume and stays unknown; [0, 0.5] misses T either way."""
+    box, target = reach.Box([0.0], [1.0]), reach.Box([0.5], [2.0])
+    assert sorted(leaves_as_list(reach.split_by_ratio(IDENTITY, box, target))) == [
+        (0.0, 0.5, "no_reach"), (0.5, 1.0, "reach")]
+    r = reach.split_by_ratio(IDENTITY, box, target, denominator="goal", min_volume_ratio=0.1)
+    leaves = sorted(leaves_as_list(r))
+    assert leaves[0] == (0.0, 0.5, "no_reach")
+    assert {v for *_, v in leaves[1:]} == {"unknown"} and leaves[-1][1] == 1.0
+    assert_partition(r.leaves, box)
+    # a big R covering T is "reach" over V(T): the whole box at once
+    assert leaves_as_list(reach.split_by_ratio(IDENTITY, box, reach.Box([0.0], [0.3]), denominator="goal")) == [
+        (0.0, 1.0, "reach")]
+    with pytest.raises(ValueError, match="denominator"):
+        reach.split_by_ratio(IDENTITY, box, target, denominator="target")
+
+
 def test_ratio_test_hand_worked_target_at_0_3():
     """y = x on [0, 1], T = [0, 0.3], tau1 = 0.7, tau2 = 0.01, leaves down to 1/16 of the volume:
     [0, .5] has 60% of R in T -> split; [.25, .5] 20% -> split; [.25, .375] 40% -> split;
