@@ -1,10 +1,23 @@
 """The Commander: tabular Q-learning over the partition, one decision every k steps.
 
 State: the box holding psi(s) (and, with `goal_conditioned`, the box holding the task goal, as
-in the reference code); action: the next target box. Epsilon-greedy, with the random choice
-restricted to the boxes that the reachability analysis found reachable from the current box,
-where any is known (paper App. C.1). When a box is split, the Q-table grows and is transferred
-(paper App. C.2 "Handling a growing state space"; the reference code's rule is `transfer="code"`).
+in the reference code); action: the next target box.
+
+Which targets it may choose from box G_i (`candidates`), in order:
+- never G_i itself, unless G_i holds the task goal (`self_target="goal_box"`, as the reference
+  code): "stay where you are" is no abstract transition, and a self pair analysed by the
+  refinement would only ever say "reach" and trap the restricted choice on G_i;
+- where the reachability analysis found boxes G_i reaches, only those, and the task goal's box
+  (paper App. C.1: "at a goal G_i, the Q-values are computed only on goals G_j that G_i is known
+  to reach"), for the greedy choice (`restrict_greedy`) and the random one
+  (`restrict_exploration`); the goal's box stays a candidate so that a box that knows one
+  reachable neighbour can still be sent to the goal;
+- otherwise every box except those found unreachable (`avoid_no_reach`, ours).
+Greedy ties (siblings of a split share their column) go to the box nearest the task goal.
+
+What the analysis found is `known[i, j]`: +1 reach, -1 no reach, 0 not known. When a box is
+split, the Q-table grows and is transferred (paper App. C.2; the reference code's rule is
+`transfer="code"`).
 """
 from __future__ import annotations
 
@@ -12,17 +25,20 @@ import numpy as np
 
 from .config import CommanderConfig
 
-__all__ = ["Commander"]
+__all__ = ["Commander", "REACH", "NO_REACH", "UNKNOWN"]
 
 CODE_FILL = -1000.0  # the reference code's value for new Q entries
+REACH, NO_REACH, UNKNOWN = 1, -1, 0
+_VERDICT = {"reach": REACH, "no_reach": NO_REACH, "unknown": UNKNOWN}
 
 
 class Commander:
     def __init__(self, n_boxes: int, cfg: CommanderConfig, seed: int = 0):
         self.cfg = cfg
         m = n_boxes if cfg.goal_conditioned else 1
-        self.q = np.zeros((n_boxes, m, n_boxes))          # Q[start, goal box, target]
-        self.reachable = np.zeros((n_boxes, n_boxes), bool)  # known by the analysis: start -> target
+        self.q = np.zeros((n_boxes, m, n_boxes))            # Q[start, goal box, target]
+        self.updates = np.zeros(self.q.shape, np.int64)      # Q-learning updates of each entry
+        self.known = np.zeros((n_boxes, n_boxes), np.int8)   # the analysis' verdict start -> target
         self.epsilon = cfg.epsilon_start
         self.rng = np.random.default_rng(seed)
 
@@ -30,24 +46,60 @@ class Commander:
     def n(self) -> int:
         return self.q.shape[0]
 
+    @property
+    def reachable(self) -> np.ndarray:
+        """(n, n) bool: the analysis found that start reaches target."""
+        return self.known == REACH
+
     def _g(self, goal_box: int) -> int:
         return goal_box if self.cfg.goal_conditioned else 0
 
-    def greedy(self, start: int, goal_box: int) -> int:
-        return int(np.argmax(self.q[start, self._g(goal_box)]))
+    # ----------------------------------------------------------------------------- choosing
+    def candidates(self, start: int, goal_box: int, restrict: bool = True) -> np.ndarray:
+        """The targets allowed from `start` (see the module docstring); never empty."""
+        ok = np.ones(self.n, bool)
+        if self.cfg.self_target == "goal_box" and start != goal_box and self.n > 1:
+            ok[start] = False
+        row = self.known[start]
+        if restrict:
+            reach = ok & (row == REACH)
+            if reach.any():
+                reach[goal_box] = ok[goal_box] and row[goal_box] != NO_REACH
+                return np.flatnonzero(reach)
+        if self.cfg.avoid_no_reach:
+            some = ok & (row != NO_REACH)
+            if some.any():
+                return np.flatnonzero(some)
+        return np.flatnonzero(ok)
 
-    def select(self, start: int, goal_box: int, explore: bool = True) -> int:
+    def greedy(self, start: int, goal_box: int, tiebreak=None) -> int:
+        """argmax of Q over the candidates; ties go to the smallest `tiebreak` (n,) value (the
+        distance of each box to the task goal), then to the lowest index."""
+        cand = self.candidates(start, goal_box, self.cfg.restrict_greedy)
+        vals = self.q[start, self._g(goal_box), cand]
+        best = cand[vals >= vals.max() - 1e-12 * max(1.0, abs(vals.max()))]
+        if tiebreak is not None and len(best) > 1:
+            best = best[np.asarray(tiebreak)[best] <= np.asarray(tiebreak)[best].min()]
+        return int(best[0])
+
+    def select(self, start: int, goal_box: int, explore: bool = True, tiebreak=None) -> int:
         if explore and self.rng.random() < self.epsilon:
-            known = np.flatnonzero(self.reachable[start]) if self.cfg.restrict_exploration else []
-            return int(self.rng.choice(known)) if len(known) else int(self.rng.integers(self.n))
-        return self.greedy(start, goal_box)
+            return int(self.rng.choice(self.candidates(start, goal_box, self.cfg.restrict_exploration)))
+        return self.greedy(start, goal_box, tiebreak)
 
+    # ----------------------------------------------------------------------------- learning
     def update(self, start: int, goal_box: int, target: int, reward: float, next_start: int, done: bool) -> float:
-        """One Q-learning step; returns the TD error."""
+        """One Q-learning step; returns the TD error. The bootstrap is the best value among the
+        targets the Commander may choose from `next_start`."""
         g = self._g(goal_box)
-        boot = 0.0 if done else self.cfg.gamma * self.q[next_start, g].max()
+        if done:
+            boot = 0.0
+        else:
+            cand = self.candidates(next_start, goal_box, self.cfg.restrict_greedy)
+            boot = self.cfg.gamma * self.q[next_start, g, cand].max()
         td = reward + boot - self.q[start, g, target]
         self.q[start, g, target] += self.cfg.lr * td
+        self.updates[start, g, target] += 1
         return float(td)
 
     def decay_epsilon(self) -> None:
@@ -58,47 +110,56 @@ class Commander:
             self.epsilon = max(c.epsilon_min, self.epsilon * c.epsilon_decay)
 
     def record_reachability(self, start: int, target: int, verdict: str) -> None:
-        if verdict == "reach":
-            self.reachable[start, target] = True
-        elif verdict == "no_reach":
-            self.reachable[start, target] = False
+        """The analysis' verdict for (start, target): "reach", "no_reach" or "unknown"."""
+        self.known[start, target] = _VERDICT[verdict]
 
     def on_split(self, i: int, children: list[int], target: int, verdicts: list[str]) -> None:
         """Grow the table after box `i` became `children` ([i, N, N+1, ...], as `Partition.split`
-        returns), the split having been made for the pair (i, target); `verdicts[c]` is child c's
-        verdict for reaching `target`."""
+        returns), the split having been made for the pair (i, target), target != i;
+        `verdicts[c]` is child c's verdict for reaching `target`."""
+        if target == i or target in children[1:]:
+            raise ValueError(f"on_split: the target {target} of the split pair must be another box than {i}")
         n_old, n_new = self.n, self.n + len(children) - 1
-        old_q = self.q
+        if len(children) != n_new - n_old + 1 or list(children[1:]) != list(range(n_old, n_new)):
+            raise ValueError(f"on_split: children {children} are not [i, {n_old}, ..., {n_new - 1}]")
         src = np.concatenate([np.arange(n_old), np.full(n_new - n_old, i)])  # new index -> old index
         gsrc = src if self.cfg.goal_conditioned else np.zeros(1, int)
         if self.cfg.transfer == "code":
             q = np.full((n_new, len(gsrc), n_new), CODE_FILL)
-            q[:n_old, : old_q.shape[1], :n_old] = old_q
+            q[:n_old, : self.q.shape[1], :n_old] = self.q
             q[i, :, target] = 0.0
+            upd = np.zeros(q.shape, np.int64)
+            upd[:n_old, : self.q.shape[1], :n_old] = self.updates
         else:
             # Paper: every row and column of a child copies box i's, ...
-            q = old_q[np.ix_(src, gsrc, src)].copy()
+            q = self.q[np.ix_(src, gsrc, src)].copy()
+            upd = self.updates[np.ix_(src, gsrc, src)].copy()
             # ... except the children's values toward the target of the analysed pair: the best
-            # value any box has toward it for a child that reaches it, the worst for one that
-            # does not (an undecided child keeps i's value).
-            best = q[:, :, target].max(axis=0)   # (goal boxes,)
-            worst = q[:, :, target].min(axis=0)
+            # value any box has toward it for a child that reaches it, the worst for the rest.
+            # Over the entries Q-learning has updated: an untouched 0 is no value (rewards are
+            # <= 0, so it would beat every real one); with none updated, i's value is kept.
+            col, seen = self.q[:, :, target], self.updates[:, :, target] > 0   # (n_old, goal boxes)
+            best = np.where(seen, col, -np.inf).max(0)[gsrc]
+            worst = np.where(seen, col, np.inf).min(0)[gsrc]
             for c, v in zip(children, verdicts):
-                if v == "reach":
-                    q[c, :, target] = best
-                elif v == "no_reach":
-                    q[c, :, target] = worst
-        self.q = q
-        r = self.reachable[np.ix_(src, src)].copy()
+                new = best if v == "reach" else worst
+                q[c, :, target] = np.where(np.isfinite(new), new, q[c, :, target])
+        self.q, self.updates = q, upd
+        # What the analysis knew: G_i's rows hold for every part of it; what was known about
+        # reaching G_i says little about each child, so those columns become unknown.
+        k = self.known[np.ix_(src, src)].copy()
+        k[:, children] = UNKNOWN
         for c, v in zip(children, verdicts):
-            r[c, target] = v == "reach"
-        self.reachable = r
+            k[c, target] = _VERDICT[v]
+        self.known = k
 
     def state_dict(self) -> dict:
-        return {"q": self.q.copy(), "reachable": self.reachable.copy(), "epsilon": self.epsilon,
-                "rng": self.rng.bit_generator.state}
+        return {"q": self.q.copy(), "updates": self.updates.copy(), "known": self.known.copy(),
+                "epsilon": self.epsilon, "rng": self.rng.bit_generator.state}
 
     def load_state_dict(self, s: dict) -> None:
-        self.q, self.reachable = np.array(s["q"]), np.array(s["reachable"])
+        self.q = np.array(s["q"])
+        self.updates = np.array(s["updates"]) if "updates" in s else (self.q != 0).astype(np.int64)
+        self.known = np.array(s["known"], np.int8) if "known" in s else np.array(s["reachable"], np.int8)
         self.epsilon = float(s["epsilon"])
         self.rng.bit_generator.state = s["rng"]

@@ -1,12 +1,15 @@
 import numpy as np
 
-from star.commander import Commander
+import pytest
+
+from star.commander import NO_REACH, REACH, UNKNOWN, Commander
 from star.config import CommanderConfig
 
 
 def _filled(cfg, n=3, seed=0):
     c = Commander(n, cfg)
     c.q = np.random.default_rng(seed).normal(size=c.q.shape)
+    c.updates[:] = 1
     return c
 
 
@@ -28,7 +31,7 @@ def test_paper_transfer_on_split():
     # columns toward the children copy the column toward box 1; unrelated entries are kept
     assert q[0, 0, 3] == old[0, 0, 1] and q[0, 0, 1] == old[0, 0, 1]
     assert q[0, 0, 2] == old[0, 0, 2] and q[2, 0, 0] == old[2, 0, 0]
-    assert c.reachable[1, 2] and not c.reachable[3, 2]
+    assert c.reachable[1, 2] and not c.reachable[3, 2] and c.known[3, 2] == NO_REACH
 
 
 def test_code_transfer_on_split():
@@ -43,12 +46,76 @@ def test_code_transfer_on_split():
     assert np.array_equal(c.q[:3, :3, :3], keep)
 
 
-def test_exploration_is_restricted_to_known_reachable_boxes():
+def test_exploration_is_restricted_to_known_reachable_boxes_and_the_goal_box():
     c = Commander(5, CommanderConfig(epsilon_start=1.0))
-    c.reachable[2, [1, 4]] = True
+    c.known[2, [1, 4]] = REACH
     picks = {c.select(2, 0) for _ in range(200)}
-    assert picks == {1, 4}
+    assert picks == {1, 4, 0}  # box 0 holds the task goal: it stays a candidate
+    assert {c.select(2, 3) for _ in range(200)} == {1, 3, 4}
     assert len({c.select(0, 0) for _ in range(300)}) == 5  # nothing known from box 0: all boxes
+
+
+def test_no_self_target_unless_the_box_holds_the_task_goal():
+    """A Commander in G_2 never sends itself to G_2 (no abstract transition; the reference code
+    never proposes it), except when G_2 is the task goal's box. Before: every box, G_2 included."""
+    c = Commander(4, CommanderConfig(epsilon_start=1.0))
+    assert {c.select(2, 0) for _ in range(300)} == {0, 1, 3}
+    assert {c.select(2, 2) for _ in range(300)} == {0, 1, 2, 3}
+    c.q[2, 0, 2] = 10.0  # even the greedy choice: its own box is not a candidate
+    assert c.select(2, 0, explore=False) != 2
+    assert Commander(4, CommanderConfig(epsilon_start=1.0, self_target="always")).candidates(2, 0).tolist() == [0, 1, 2, 3]
+
+
+def test_greedy_choice_is_restricted_to_what_the_analysis_found():
+    """Paper App. C.1: at G_i the Q-values are computed only on the goals G_i is known to reach
+    (and the goal's box); with none known, the boxes found unreachable are skipped. Before: the
+    restriction applied to random choices only."""
+    c = Commander(5, CommanderConfig(goal_conditioned=False))
+    c.q[1, 0] = [-2.0, -9.0, -5.0, -1.0, -3.0]
+    c.known[1, 4] = REACH
+    assert c.select(1, 0, explore=False) == 0          # the goal's box stays allowed
+    assert c.select(1, 2, explore=False) == 4          # best known-reachable, not box 3 (-1, unknown)
+    c.known[1, 4] = NO_REACH
+    assert c.select(1, 2, explore=False) == 3          # nothing known reachable: skip the unreachable
+    c.known[1, 3] = NO_REACH
+    assert c.select(1, 2, explore=False) == 0
+    free = Commander(5, CommanderConfig(goal_conditioned=False, restrict_greedy=False, avoid_no_reach=False))
+    free.q[:], free.known[:] = c.q, c.known
+    assert free.select(1, 2, explore=False) == 3
+
+
+def test_greedy_ties_go_to_the_box_nearest_the_goal():
+    c = Commander(4, CommanderConfig(goal_conditioned=False))
+    c.q[0, 0] = [0.0, -1.0, -1.0, -1.0]
+    assert c.select(0, 3, explore=False, tiebreak=[0.0, 5.0, 1.0, 3.0]) == 2
+    assert c.select(0, 3, explore=False) == 1
+
+
+def test_split_transfer_ignores_entries_never_updated():
+    """The reaching child gets the best value any box has toward the target, over the entries
+    Q-learning has touched: an untouched 0 is above every real value (rewards <= 0). Before: the
+    child got 0, the never-updated entry."""
+    c = Commander(3, CommanderConfig(goal_conditioned=False))
+    c.update(0, 0, 2, reward=-4.0, next_start=2, done=True)   # Q[0, 2] = -0.04
+    c.update(1, 0, 2, reward=-8.0, next_start=2, done=True)   # Q[1, 2] = -0.08; Q[2, 2] never updated
+    c.on_split(1, [1, 3], 2, ["reach", "no_reach"])
+    assert np.isclose(c.q[1, 0, 2], -0.04) and np.isclose(c.q[3, 0, 2], -0.08)
+    fresh = Commander(3, CommanderConfig(goal_conditioned=False))
+    fresh.q[1, 0, 2] = -3.0
+    fresh.on_split(1, [1, 3], 2, ["reach", "no_reach"])  # nothing updated: i's value is kept
+    assert fresh.q[1, 0, 2] == -3.0 and fresh.q[3, 0, 2] == -3.0
+
+
+def test_split_keeps_what_is_known_from_the_box_not_toward_it():
+    c = Commander(3, CommanderConfig())
+    c.known[1, 0] = REACH     # all of G_1 reaches G_0: so does each part of it
+    c.known[0, 1] = REACH     # G_0 reaches G_1: not a statement about either half
+    c.on_split(1, [1, 3], 2, ["reach", "unknown"])
+    assert c.known[1, 0] == REACH and c.known[3, 0] == REACH
+    assert c.known[0, 1] == UNKNOWN and c.known[0, 3] == UNKNOWN
+    assert c.known[1, 2] == REACH and c.known[3, 2] == UNKNOWN
+    with pytest.raises(ValueError, match="target"):
+        c.on_split(2, [2, 4], 2, ["reach", "no_reach"])
 
 
 def test_q_update_moves_toward_target():
