@@ -132,6 +132,28 @@ class ForwardModel:
         """MSE in raw psi units of the prediction on (x, y)."""
         return float(self.transition_errors(x, y).mean())
 
+    # ----------------------------------------------------------------------------- a round
+    def learn_round(self, store: TransitionStore, pairs, new_rows) -> list[bool]:
+        """One round after an episode (paper Algorithm 1, App. B) over the modelled pairs
+        `pairs` [(i, key, rows)]: i the start box's index, key = (start uid, target uid), rows
+        the pair's recent transitions in `store`; `new_rows` the rows written in the episode.
+        Records the stability errors (paper: each of the episode's transitions of a pair,
+        predicted before training on it; code: the pair's MSE after training), trains F_k on the
+        pairs' rows and returns whether each pair is stable."""
+        st = store
+        if self.cfg.stability == "paper" and self.trained:
+            new = np.asarray(new_rows, dtype=np.int64)
+            for i, key, _ in pairs:
+                r = new[(st.start[new] == i) & (st.target_uid[new] == key[1])]
+                for e in self.transition_errors(np.concatenate([st.psi[r], st.target[r]], 1), st.psi_next[r]):
+                    self.record_error(key, float(e))
+        rows = np.concatenate([r for *_, r in pairs])
+        self.train(np.concatenate([st.psi[rows], st.target[rows]], 1), st.psi_next[rows])
+        if self.cfg.stability == "code":
+            for _, key, r in pairs:
+                self.record_error(key, self.error(np.concatenate([st.psi[r], st.target[r]], 1), st.psi_next[r]))
+        return [self.is_stable(key) for _, key, _ in pairs]
+
     # ----------------------------------------------------------------------------- stability
     def record_error(self, key: tuple[int, int], err: float) -> None:
         self.errors.setdefault(key, deque(maxlen=self.cfg.stability_window)).append(err)

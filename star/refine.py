@@ -1,9 +1,15 @@
 """Refinement of the partition by reachability analysis of the forward model (paper Sec. 3.2).
 
-For a visited, stable pair (G_i, G_j): bound F_k(G_i, G_j) with `reach` in the chosen domain,
-apply the ratio test (reach if V(R ∩ G_j)/V(R) >= tau1, no-reach if V(R ∩ G_j)/V(G_j) <= tau2),
-and split G_i where undecided, by `reach.split_by_ratio` (one batched branch and bound per pair).
-If the leaves do not all share one verdict, G_i is replaced by the leaves.
+For a visited, stable pair (G_i, G_j), G_i != G_j: bound F_k(G_i, G_j) with `reach` in the chosen
+domain, label the leaves of `reach.split_by_ratio` by the ratio test (reach if V(R ∩ G_j)/V(R)
+>= tau1, or over V(G_j) with `ratio_denominator="goal"`; no-reach if V(R ∩ G_j)/V(G_j) <= tau2;
+unknown where the minimum volume stops the splitting), then split G_i into the part that reaches
+G_j and the rest (paper: "two sets of intervals, subsets of G_i, that either satisfy the
+reachability property or not"; unknown counts as not reaching, as in the reference code). Each
+part is merged into as few boxes as the leaves allow (`merge_boxes`), and the split is made only
+if at least `min_support` real transitions of the pair start in the reaching part and end in
+G_j (reference code): a split is never made on the model's extrapolation alone. A pair whose
+verdict is known is not analysed again (`reanalyse`).
 
 The target box enters F_k as constant inputs (the degenerate bounds of G_j): they are folded
 into the first layer's bias (`ForwardModel.network_for_target`), which is exact, so the analysed
@@ -19,102 +25,134 @@ import numpy as np
 import torch
 
 import reach
+from .commander import UNKNOWN
 from .config import RefineConfig
 
-__all__ = ["PairResult", "analyse_pair", "refine"]
+__all__ = ["PairResult", "analyse_pair", "merge_boxes", "refine"]
 
 
 @dataclass
 class PairResult:
     start: int                 # index of G_i at analysis time
     target: int                # index of G_j
-    lowers: np.ndarray         # (L, d) the leaves partitioning G_i
+    lowers: np.ndarray         # (L, d) the boxes partitioning G_i (leaves, or merged parts)
     uppers: np.ndarray
-    verdicts: list[str]        # per leaf: "reach" | "no_reach" | "unknown"
+    verdicts: list[str]        # per box: "reach" | "no_reach" | "unknown"
     children: list[int] = field(default_factory=list)  # partition indices after the split (if any)
+    support: int = -1          # real transitions from the reaching part into G_j (-1: not counted)
+    note: str = ""             # why a mixed pair was not split
 
     @property
     def split(self) -> bool:
         return len(set(self.verdicts)) > 1
 
+    @property
+    def verdict(self) -> str:
+        """The pair's verdict as a whole: reach / no_reach when every part agrees, else unknown."""
+        kinds = set(self.verdicts)
+        return kinds.pop() if len(kinds) == 1 else "unknown"
+
 
 def analyse_pair(fm, partition, i: int, j: int, cfg: RefineConfig) -> PairResult:
-    """Branch and bound of the ratio test for (G_i, G_j) in one batched call."""
+    """Branch and bound of the ratio test for (G_i, G_j) in one batched call: the leaves."""
     net = fm.network_for_target(partition.lowers[j], partition.uppers[j])
     box = reach.Box(torch.as_tensor(partition.lowers[i]), torch.as_tensor(partition.uppers[i]))
     target = reach.Box(torch.as_tensor(partition.lowers[j]), torch.as_tensor(partition.uppers[j]))
-    kw = dict(tau1=cfg.tau1, tau2=cfg.tau2, min_volume_ratio=cfg.min_volume_ratio, max_depth=cfg.max_depth,
-              split=cfg.split)
-    if cfg.ratio_denominator == "goal":  # the paper's text: tau1 over V(G_j); reach implements the code's V(R)
-        res = split_by_ratio_goal_denominator(net, box, target, cfg.domain, **kw)
-    else:
-        res = reach.split_by_ratio(net, box, target, cfg.domain, **kw)
+    res = reach.split_by_ratio(net, box, target, cfg.domain, tau1=cfg.tau1, tau2=cfg.tau2,
+                               min_volume_ratio=cfg.min_volume_ratio, max_depth=cfg.max_depth, split=cfg.split,
+                               denominator=cfg.ratio_denominator)
     leaves = res.leaves
     return PairResult(i, j, leaves.lower.reshape(-1, partition.dim).numpy().astype(np.float64),
                       leaves.upper.reshape(-1, partition.dim).numpy().astype(np.float64), list(res.verdicts))
 
 
+def merge_boxes(lowers, uppers, groups) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """Merge boxes of the same group that share a whole face (their union is a box) until no
+    two do. Boxes are (L, d), `groups` L labels; returns the merged lowers, uppers and groups.
+    Exact on the leaves of a bisection (their faces are the same floats)."""
+    lo, hi, g = [np.array(x, float) for x in lowers], [np.array(x, float) for x in uppers], list(groups)
+    merged = True
+    while merged:
+        merged = False
+        for a in range(len(lo)):
+            for b in range(a + 1, len(lo)):
+                if g[a] != g[b]:
+                    continue
+                same = (lo[a] == lo[b]) & (hi[a] == hi[b])
+                if same.sum() != len(same) - 1:
+                    continue
+                k = int(np.flatnonzero(~same)[0])
+                if hi[a][k] == lo[b][k] or hi[b][k] == lo[a][k]:
+                    lo[a][k], hi[a][k] = min(lo[a][k], lo[b][k]), max(hi[a][k], hi[b][k])
+                    del lo[b], hi[b], g[b]
+                    merged = True
+                    break
+            if merged:
+                break
+    return np.array(lo), np.array(hi), g
+
+
+def _two_parts(r: PairResult) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """G_i as the part reaching G_j and the rest, each merged: (lowers, uppers, verdicts), the
+    reaching boxes first. A rest box is "no_reach" if all its leaves are, else "unknown"."""
+    reaching = [v == "reach" for v in r.verdicts]
+    lo, hi, grp = merge_boxes(r.lowers, r.uppers, [0 if x else 1 for x in reaching])
+    order = np.argsort(grp, kind="stable")
+    lo, hi, grp = lo[order], hi[order], [grp[k] for k in order]
+    verdicts = []
+    for a, b, gr in zip(lo, hi, grp):
+        if gr == 0:
+            verdicts.append("reach")
+            continue
+        inside = [(ll >= a - 1e-12).all() and (uu <= b + 1e-12).all() for ll, uu in zip(r.lowers, r.uppers)]
+        leaf_v = {v for v, inn in zip(r.verdicts, inside) if inn}
+        verdicts.append("no_reach" if leaf_v == {"no_reach"} else "unknown")
+    return lo, hi, verdicts
+
+
+def support(store, partition, i: int, j: int, lowers, uppers) -> int:
+    """Real transitions of the pair (G_i, G_j) that start in one of the boxes (lowers, uppers)
+    and end in G_j."""
+    rows = store.rows(i, int(partition.uids[j]))
+    if not len(rows):
+        return 0
+    psi, nxt = store.psi[rows], store.psi_next[rows]
+    start_in = ((psi[:, None] >= lowers[None]) & (psi[:, None] <= uppers[None])).all(-1).any(-1)
+    end_in = ((nxt >= partition.lowers[j]) & (nxt <= partition.uppers[j])).all(-1)
+    return int((start_in & end_in).sum())
+
+
 def refine(fm, partition, commander, store, pairs, cfg: RefineConfig) -> list[PairResult]:
     """Analyse `pairs` [(i, j)] (visited and stable) and split the partition where the analysis
-    says so, keeping the Commander's Q-table and the transition store in step. Pairs whose boxes
-    were already split in this round are skipped (their indices now name other sets). A self
-    pair (G_i, G_i) is analysed like any other: it separates the states that stay in G_i."""
+    says so, keeping the Commander's Q-table and the transition store in step. Self pairs and,
+    unless `cfg.reanalyse`, pairs whose verdict is known are skipped, and so are pairs whose
+    boxes were already split in this round (their indices now name other sets)."""
     results, touched = [], set()
     for i, j in pairs:
-        if i in touched or j in touched:
+        if i == j or i in touched or j in touched:
+            continue
+        if not cfg.reanalyse and commander.known[i, j] != UNKNOWN:
             continue
         r = analyse_pair(fm, partition, i, j, cfg)
-        if r.split and len(partition) + len(r.verdicts) - 1 <= cfg.max_boxes:
+        if r.split and cfg.split_mode == "two":
+            if "reach" in r.verdicts:
+                r.lowers, r.uppers, r.verdicts = _two_parts(r)
+            else:  # nothing reaches: no reachability-aware split to make
+                r.note = "no part reaches G_j"
+        if r.split and not r.note:
+            reach_lo = r.lowers[[v == "reach" for v in r.verdicts]]
+            reach_hi = r.uppers[[v == "reach" for v in r.verdicts]]
+            r.support = support(store, partition, i, j, reach_lo, reach_hi)
+            if r.support < cfg.min_support:
+                r.note = f"{r.support} real transitions from the reaching part into G_j (< {cfg.min_support})"
+            elif len(partition) + len(r.verdicts) - 1 > cfg.max_boxes:
+                r.note = f"refine.max_boxes = {cfg.max_boxes} reached"
+        if r.split and not r.note:
             r.children = partition.split(i, r.lowers, r.uppers)
             commander.on_split(i, r.children, j, r.verdicts)
             store.on_split(partition, i)
             touched.update(r.children)
         else:
-            commander.record_reachability(i, j, r.verdicts[0] if not r.split else "unknown")
+            commander.record_reachability(i, j, r.verdict)
         results.append(r)
     return results
-
-
-# --------------------------------------------------------------------------------- paper variant
-@dataclass
-class _Ratio:
-    leaves: "reach.Box"
-    verdicts: list[str]
-    output_bounds: "reach.Box"
-    stats: dict
-
-
-def split_by_ratio_goal_denominator(network, input_box, target, domain="zonotope", *, tau1=0.7, tau2=0.01,
-                                    min_volume_ratio=0.05, max_depth=10, split="smear", denominator="goal", **_):
-    """`refine.ratio_denominator = "goal"` only: the ratio test with tau1 over V(G_j), as the
-    paper's appendix writes it, which `reach.split_by_ratio` does not offer. Breadth first, one
-    batched `reach.bounds` call per depth; splits at the midpoint of the widest edge relative to
-    the input box (no smear). Same result type as `reach.split_by_ratio`."""
-    lo, hi = input_box.lower.reshape(1, -1), input_box.upper.reshape(1, -1)
-    width0 = (hi - lo)[0]
-    v0 = float(torch.prod(width0))
-    done_lo, done_hi, done_v, done_out = [], [], [], []
-    tlo, thi = target.lower, target.upper
-    for depth in range(max_depth + 1):
-        out = reach.bounds(network, reach.Box(lo, hi), domain=domain)
-        tb = reach.Box(tlo.expand_as(out.lower), thi.expand_as(out.upper))
-        in_goal = out.inclusion_ratio(tb)  # V(R ∩ G_j) / V(G_j)
-        ratio_r = tb.inclusion_ratio(out) if denominator == "reached" else in_goal  # / V(R)
-        verdict = np.where(ratio_r.numpy() >= tau1, "reach", np.where(in_goal.numpy() <= tau2, "no_reach", "unknown"))
-        small = (torch.prod(hi - lo, -1) / 2 < min_volume_ratio * v0).numpy() | (depth == max_depth)
-        final = (verdict != "unknown") | small
-        for k in np.flatnonzero(final):
-            done_lo.append(lo[k]); done_hi.append(hi[k]); done_v.append(str(verdict[k])); done_out.append((out.lower[k], out.upper[k]))
-        keep = torch.as_tensor(~final)
-        if not keep.any():
-            break
-        lo, hi = lo[keep], hi[keep]
-        dim = ((hi - lo) / width0).argmax(-1)
-        mid = ((lo + hi) / 2).gather(1, dim[:, None])[:, 0]
-        rows = torch.arange(len(lo))
-        lhi, rlo = hi.clone(), lo.clone()
-        lhi[rows, dim], rlo[rows, dim] = mid, mid
-        lo, hi = torch.cat([lo, rlo]), torch.cat([lhi, hi])
-    leaves = reach.Box(torch.stack(done_lo), torch.stack(done_hi))
-    ob = reach.Box(torch.stack([o[0] for o in done_out]), torch.stack([o[1] for o in done_out]))
-    return _Ratio(leaves, done_v, ob, {"fallback": True})

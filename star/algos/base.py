@@ -71,6 +71,7 @@ class HierarchicalAgent:
         self.total_steps = 0
         self.timers = {"commander": 0.0, "refine": 0.0, "forward_model": 0.0}
         self.refinements = 0
+        self.refine_events: list[dict] = []  # one per analysed pair (star.refine.PairResult, summarised)
         self._begin_episode()
 
     # ----------------------------------------------------------------------------- episode
@@ -110,25 +111,41 @@ class HierarchicalAgent:
     def _decide(self, obs, psi, explore: bool) -> None:
         t0 = time.perf_counter()
         self._close_commander(obs)
-        start, gbox = self.partition.lookup(psi), self._goal_box()
-        target = self.commander.select(start, gbox, explore)
-        self.cmd = {"start": start, "gbox": gbox, "target": target, "psi": psi.copy(), "best": -np.inf, "n": 0}
+        p, gd = self.partition, self.spec.goal_dim
+        start, gbox = p.lookup(psi), self._goal_box()
+        gap = np.maximum(np.maximum(p.lowers[:, :gd] - self.task_goal, self.task_goal - p.uppers[:, :gd]), 0)
+        target = self.commander.select(start, gbox, explore, tiebreak=(gap * gap).sum(-1))
+        lo, hi = self._target_box(target, gbox)
+        self.cmd = {"start": start, "gbox": gbox, "target": target, "lo": lo, "hi": hi, "psi": psi.copy(),
+                    "best": -np.inf, "n": 0}
         self.goal_sequence.append(target)
         self.start_sequence.append(start)
         self.edges.append((start, target))
         if not self.use_tutor:
-            self.subgoal = self.partition.centers()[target]
+            self.subgoal = (lo + hi) / 2
         self.timers["commander"] += time.perf_counter() - t0
+
+    def _target_box(self, target: int, gbox: int) -> tuple[np.ndarray, np.ndarray]:
+        """Where the levels below are sent for the target box: the box itself, or, for the task
+        goal's box with `commander.goal_box_target = "goal"`, the part of it within 1 of g* in the
+        goal's coordinates (reference code: g* +- 1), so that its centre is the goal (Ant Fall's
+        goal box has its centre 5 from g*, and success needs < 5)."""
+        p = self.partition
+        lo, hi = p.lowers[target].copy(), p.uppers[target].copy()
+        if target == gbox and self.cfg.commander.goal_box_target == "goal":
+            gd = self.spec.goal_dim
+            g = np.clip(self.task_goal, lo[:gd], hi[:gd])
+            lo[:gd], hi[:gd] = np.maximum(lo[:gd], g - 1.0), np.minimum(hi[:gd], g + 1.0)
+        return lo, hi
 
     def _context(self) -> np.ndarray:
         if self.tutor_context == "box":
-            j = self.cmd["target"]
-            return np.concatenate([self.partition.lowers[j], self.partition.uppers[j]])
+            return np.concatenate([self.cmd["lo"], self.cmd["hi"]])
         return np.asarray(self.task_goal, dtype=float)
 
     def tutor_reward(self, tut: dict, next_obs) -> float:
         if self.tutor_context == "box":
-            c = self.partition.centers()[self.cmd["target"]]
+            c = (self.cmd["lo"] + self.cmd["hi"]) / 2
             return -float(np.linalg.norm(next_obs[self.psi_idx] - c)) * self.cfg.tutor.reward_scale
         return tut["rext"] * self.cfg.tutor.reward_scale
 
@@ -201,41 +218,31 @@ class HierarchicalAgent:
 
     # ----------------------------------------------------------------------------- refinement
     def _refine(self) -> dict:
-        """Record the errors of F_k on this episode's transitions of the visited pairs with enough
-        data, train F_k on those pairs, and refine on the stable ones (paper Algorithm 1, lines
-        after the episode; App. B). Returns this episode's counts of ready, stable, analysed
-        pairs and splits."""
+        """Paper Algorithm 1 after an episode: F_k learns from the visited pairs with enough data
+        and says which are stable; the stable pairs are analysed and refined. Returns this
+        episode's counts of ready, stable, analysed pairs and splits."""
         t0 = time.perf_counter()
-        fmc, p = self.cfg.forward_model, self.partition
-        pairs = list(dict.fromkeys(self.edges))  # visited, in order, without repeats
+        p, fmc = self.partition, self.cfg.forward_model
         ready = []
-        for i, j in pairs:
+        for i, j in dict.fromkeys(self.edges):  # visited, in order, without repeats
             rows = self.store.rows(i, int(p.uids[j]))
             if len(rows) >= fmc.min_pair_steps:
-                ready.append((i, j, self.store.recent(rows, fmc.max_samples_per_pair)))
+                ready.append((i, j, (int(p.uids[i]), int(p.uids[j])), self.store.recent(rows, fmc.max_samples_per_pair)))
         if not ready:
             return {"ready": 0, "stable": 0, "analysed": 0, "splits": 0}
-        st, fm = self.store, self.fm
-        keys = [(int(p.uids[i]), int(p.uids[j])) for i, j, _ in ready]
-        if fm.cfg.stability == "paper" and fm.trained:
-            # The errors of this episode's transitions of each pair, predicted before training on them.
-            new = np.asarray(self.episode_rows, dtype=np.int64)
-            for (i, j, _), key in zip(ready, keys):
-                r = new[(st.start[new] == i) & (st.target_uid[new] == p.uids[j])]
-                for e in fm.transition_errors(np.concatenate([st.psi[r], st.target[r]], 1), st.psi_next[r]):
-                    fm.record_error(key, float(e))
-        rows = np.concatenate([r for *_, r in ready])
-        fm.train(np.concatenate([st.psi[rows], st.target[rows]], 1), st.psi_next[rows])
-        if fm.cfg.stability == "code":
-            for (_, _, r), key in zip(ready, keys):
-                fm.record_error(key, fm.error(np.concatenate([st.psi[r], st.target[r]], 1), st.psi_next[r]))
-        stable = [(i, j) for (i, j, _), key in zip(ready, keys) if fm.is_stable(key)]
+        is_stable = self.fm.learn_round(self.store, [(i, key, rows) for i, _, key, rows in ready], self.episode_rows)
+        stable = [(i, j) for (i, j, *_), ok in zip(ready, is_stable) if ok]
         t1 = time.perf_counter()
         self.timers["forward_model"] += t1 - t0
         results = refine(self.fm, p, self.commander, self.store, stable, self.cfg.refine) if stable else []
         self.timers["refine"] += time.perf_counter() - t1
         n_split = sum(bool(r.children) for r in results)
         self.refinements += n_split
+        for r in results:
+            self.refine_events.append({
+                "step": self.total_steps, "start": r.start, "target": r.target, "verdict": r.verdict,
+                "parts": r.verdicts, "children": r.children, "support": r.support, "note": r.note,
+                "boxes": len(p)})
         return {"ready": len(ready), "stable": len(stable), "analysed": len(results), "splits": n_split}
 
     # ----------------------------------------------------------------------------- state
@@ -244,7 +251,8 @@ class HierarchicalAgent:
 
     def state_dict(self) -> dict:
         s = {"controller": self.controller.td3.state_dict(), "total_steps": self.total_steps,
-             "rng": self.rng.bit_generator.state, "timers": dict(self.timers), "refinements": self.refinements}
+             "rng": self.rng.bit_generator.state, "timers": dict(self.timers), "refinements": self.refinements,
+             "refine_events": list(self.refine_events)}
         if self.use_tutor:
             s["tutor"] = self.tutor.state_dict()
         if self.use_commander:
@@ -255,6 +263,7 @@ class HierarchicalAgent:
     def load_state_dict(self, s: dict) -> None:
         self.controller.td3.load_state_dict(s["controller"])
         self.total_steps, self.refinements = s["total_steps"], s["refinements"]
+        self.refine_events = list(s.get("refine_events", []))
         self.rng.bit_generator.state = s["rng"]
         self.timers.update(s["timers"])
         if self.use_tutor:

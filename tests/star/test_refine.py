@@ -13,7 +13,7 @@ from star.commander import Commander
 from star.config import CommanderConfig, RefineConfig
 from star.forward_model import TransitionStore
 from star.partition import Partition
-from star.refine import analyse_pair, refine
+from star.refine import analyse_pair, merge_boxes, refine
 
 
 class HandBuiltModel:
@@ -27,6 +27,14 @@ class HandBuiltModel:
         return reach.Network.from_layers([(W1, b1), (W2, torch.zeros(32, dtype=torch.float64)), (W3, b3)])
 
 
+def _store_with(p, transitions, target=2):
+    """A store holding real k-step transitions (psi, psi') of the pair (box of psi, G_target)."""
+    store = TransitionStore(16, 2)
+    for psi, nxt in transitions:
+        store.add(psi, p.lowers[target], p.uppers[target], nxt, int(p.uids[target]), p.lookup(psi))
+    return store
+
+
 def _setup():
     p = Partition([0, 0], [20, 8], [[0, 0], [8, 0], [10, 0]], [[8, 8], [10, 8], [20, 8]])
     p.check()
@@ -38,12 +46,14 @@ def test_refinement_finds_the_known_split(domain):
     p = _setup()
     cmd = Commander(len(p), CommanderConfig(goal_conditioned=False))
     cmd.q[:] = np.arange(9.0).reshape(3, 1, 3)
-    store = TransitionStore(16, 2)
+    store = _store_with(p, [([2.0, 3.0], [15.0, 3.5])])  # one real transition from x <= 4 into G_j
     cfg = RefineConfig(domain=domain, min_volume_ratio=0.01, max_depth=8)
     results = refine(HandBuiltModel(), p, cmd, store, [(0, 2)], cfg)
     p.check()
     (r,) = results
     assert r.split and len(p) == 3 + len(r.children) - 1
+    # the paper's split: the part reaching G_j and the rest, each merged into one box here
+    assert sorted(r.verdicts) == ["no_reach", "reach"] and len(r.children) == 2
     for c, v in zip(r.children, r.verdicts):
         if v == "reach":
             assert p.uppers[c, 0] <= 4.5 + 1e-9
@@ -65,3 +75,50 @@ def test_a_pair_that_reaches_everywhere_is_not_split():
     refine(HandBuiltModel(), p, cmd, TransitionStore(4, 2), [(0, 2)], RefineConfig())
     assert len(p) == 3 and cmd.reachable[0, 2]
 
+
+
+def test_no_split_without_a_real_transition_from_the_reaching_part():
+    """The model alone says [0, 4.5] x [0, 8] reaches G_j, but no transition seen from there went
+    into G_j: no split (reference code), the pair stays undecided. Before: split regardless."""
+    p = _setup()
+    cmd = Commander(len(p), CommanderConfig())
+    store = _store_with(p, [([6.0, 3.0], [9.0, 3.5]), ([2.0, 3.0], [9.0, 3.0])])
+    (r,) = refine(HandBuiltModel(), p, cmd, store, [(0, 2)], RefineConfig(min_volume_ratio=0.01, max_depth=8))
+    assert len(p) == 3 and not r.children and r.support == 0 and "real transitions" in r.note
+    assert cmd.known[0, 2] == 0
+    (r,) = refine(HandBuiltModel(), p, cmd, store, [(0, 2)], RefineConfig(min_volume_ratio=0.01, max_depth=8, min_support=0))
+    assert r.children
+
+
+def test_leaves_mode_keeps_every_leaf_and_two_mode_merges():
+    p = _setup()
+    cfg = RefineConfig(min_volume_ratio=0.01, max_depth=8, split_mode="leaves")
+    store = _store_with(p, [([2.0, 3.0], [15.0, 3.5])])
+    (r,) = refine(HandBuiltModel(), p, Commander(3, CommanderConfig()), store, [(0, 2)], cfg)
+    assert len(r.children) > 2  # the bisection's leaves, one box each
+    p.check()
+
+
+def test_self_pairs_and_decided_pairs_are_not_analysed():
+    """A self pair (G_i, G_i) is no abstract transition: never analysed. A pair whose verdict is
+    known is analysed once (reference code), unless refine.reanalyse. Before: both analysed."""
+    p = Partition([0, 0], [20, 8], [[0, 0], [4, 0], [10, 0]], [[4, 8], [10, 8], [20, 8]])
+    cmd = Commander(len(p), CommanderConfig())
+    store = TransitionStore(4, 2)
+    assert refine(HandBuiltModel(), p, cmd, store, [(0, 0), (1, 1)], RefineConfig()) == []
+    assert len(refine(HandBuiltModel(), p, cmd, store, [(0, 2)], RefineConfig())) == 1 and cmd.known[0, 2] == 1
+    assert refine(HandBuiltModel(), p, cmd, store, [(0, 2)], RefineConfig()) == []
+    assert len(refine(HandBuiltModel(), p, cmd, store, [(0, 2)], RefineConfig(reanalyse=True))) == 1
+
+
+def test_merge_boxes_merges_same_group_faces_only():
+    lo = [[0, 0], [1, 0], [0, 1], [1, 1]]
+    hi = [[1, 1], [2, 1], [1, 2], [2, 2]]
+    mlo, mhi, g = merge_boxes(lo, hi, [0, 0, 0, 1])
+    assert sorted(g) == [0, 0, 1] and len(mlo) == 3
+    vol = {gr: 0.0 for gr in g}
+    for a, b, gr in zip(mlo, mhi, g):
+        vol[gr] += float(np.prod(b - a))
+    assert vol == {0: 3.0, 1: 1.0}
+    mlo, mhi, g = merge_boxes(lo, hi, [0, 0, 0, 0])
+    assert len(mlo) == 1 and mlo[0].tolist() == [0, 0] and mhi[0].tolist() == [2, 2]
