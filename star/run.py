@@ -3,12 +3,17 @@
     RUN/config.json          the full config and each value's source
     RUN/partition.json       {"dim", "names", "low", "high", "boxes": [{"lower", "upper"}, ...]}
     RUN/forward_model.pt     F_k as a reach.Network file: (psi, G lower, G upper) (3d) -> psi after k (d)
-    RUN/goal_sequences.json  {"episodes": [{"goals", "final_state_psi", "task_goal", "success"}]}
+    RUN/goal_sequences.json  {"episodes": [{"goals", "starts", "final_state_psi", "task_goal", "success"}]}:
+                             per Commander decision its target ("goals") and the box holding
+                             psi(s) when it was chosen ("starts"), of the latest evaluation
     RUN/qtable.npy           the Commander's Q[start, goal box, target] (goal axis of size 1 if
                              the Commander is not goal-conditioned)
     RUN/visits.npy           how often the Commander targeted each box (Figure 3's colours)
     RUN/log.csv              one row per evaluation
     RUN/checkpoint.pt        everything needed to resume (agent, buffers, RNGs, counters)
+    RUN/snapshots/step_{step:09d}/  partition.json, forward_model.pt, goal_sequences.json as
+                             they were at that evaluation (same bytes; agents with a partition
+                             only): what `verify history` audits
 Partition indices in goal_sequences.json and qtable.npy follow partition.json's order.
 """
 from __future__ import annotations
@@ -30,6 +35,8 @@ class RunDirError(ValueError):
     pass
 
 
+SNAPSHOTS = "snapshots"  # RUN/snapshots/step_{step:09d}/: the audited files at each evaluation
+AUDITED = ("partition.json", "forward_model.pt", "goal_sequences.json")
 
 
 class RunDir:
@@ -66,9 +73,11 @@ class RunDir:
         except Exception as e:  # a truncated or foreign file
             raise RunDirError(f"{p}: unreadable checkpoint ({type(e).__name__})") from None
 
-    def save_artifacts(self, agent, goal_sequences: list[dict]) -> None:
-        """The files `verify` audits (those that exist for this algorithm)."""
-        if getattr(agent, "use_commander", False):
+    def save_artifacts(self, agent, goal_sequences: list[dict], step: int) -> None:
+        """The files `verify` audits (those that exist for this algorithm), and for an agent with
+        a partition a copy of the three audited files in snapshots/step_{step:09d}/."""
+        commander = getattr(agent, "use_commander", False)
+        if commander:
             agent.partition.save(self / "partition.json")
             agent.fm.to_network().save(self / "forward_model.pt")
             buf = io.BytesIO()
@@ -80,6 +89,11 @@ class RunDir:
             np.save(buf, visits)
             atomic_write_bytes(self / "visits.npy", buf.getvalue())
         atomic_write_text(self / "goal_sequences.json", json.dumps({"episodes": goal_sequences}))
+        if commander:
+            # copied from the files just written: a snapshot is exactly this evaluation's top-level files
+            snap = self / SNAPSHOTS / f"step_{step:09d}"
+            for name in AUDITED:
+                atomic_write_bytes(snap / name, (self / name).read_bytes())
 
     def write_log(self, rows: list[dict]) -> None:
         if not rows:

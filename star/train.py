@@ -25,7 +25,8 @@ __all__ = ["Trainer", "evaluate"]
 
 def evaluate(agent, env, episodes: int, seed: int, record: int = 0):
     """Success rate on the evaluation goal, and the Commander's goal sequences of the first
-    `record` episodes. Uses no RNG of the agent (no exploration)."""
+    `record` episodes: per decision the target ("goals") and the box holding psi(s) when it
+    was chosen ("starts"). Uses no RNG of the agent (no exploration)."""
     successes, seqs, dists = [], [], []
     for e in range(episodes):
         obs, info = env.reset(seed=seed + e, options={"goal_mode": "eval"})
@@ -41,8 +42,11 @@ def evaluate(agent, env, episodes: int, seed: int, record: int = 0):
         dists.append(float(info["distance"]))
         if e < record:
             psi = obs[agent.psi_idx]
-            seqs.append({"goals": list(map(int, agent.goal_sequence)), "final_state_psi": psi.tolist(),
-                         "task_goal": np.asarray(info["goal"]).tolist(), "success": bool(info["success"])})
+            # LESSON has no Commander and no start_sequence: its goals and starts are both empty
+            seqs.append({"goals": list(map(int, agent.goal_sequence)),
+                         "starts": list(map(int, getattr(agent, "start_sequence", []))),
+                         "final_state_psi": psi.tolist(), "task_goal": np.asarray(info["goal"]).tolist(),
+                         "success": bool(info["success"])})
     return float(np.mean(successes)), float(np.mean(dists)), seqs
 
 
@@ -182,7 +186,7 @@ class Trainer:
                "eval_s": time.perf_counter() - t0, **self.refined}
         self.rows.append(row)
         self.run.write_log(self.rows)
-        self.run.save_artifacts(agent, seqs)
+        self.run.save_artifacts(agent, seqs, self.step)
         if self.tb is not None:
             for k, v in row.items():
                 if k != "step":

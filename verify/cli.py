@@ -2,6 +2,7 @@
 
     verify pair RUN --from I --to J [--domain D]     Definition 1 for (G_I, G_J)
     verify audit RUN [--domain D] [--json]           Definition 3, condition by condition
+    verify history RUN [--domain D] [--out PNG]      Definition 3 at each saved snapshot, charted
     verify bounds MODEL --box BOX [--domain D ...]   output bounds per domain, timed
     verify vnnlib MODEL.onnx PROP.vnnlib [--timeout S] [--result FILE]
 
@@ -12,10 +13,12 @@ Exit codes: 0 every check holds / unsat; 1 some check violated / sat; 2 unknown 
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import math
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -23,11 +26,12 @@ import torch
 
 import reach
 from reach import Box, Network, NetworkFormatError
+from reach.files import atomic_write_bytes, atomic_write_text
 from reach.onnx import OnnxImportError, load_onnx
 from reach.vnnlib import VnnlibError, read_vnnlib
 
 from . import definitions as defs
-from .run import RunFormatError, load_run
+from .run import RunFormatError, load_run, snapshots
 
 try:
     from reach.bab import SPLITS as _SPLITS
@@ -153,8 +157,32 @@ def cmd_pair(args) -> int:
 
 
 # ---------------------------------------------------------------------------------------- audit
-def cmd_audit(args) -> int:
-    run = load_run(args.run)
+READINGS = {  # condition (3)'s pairs, by what the run saved (docs/verify.md, Definition 3)
+    "start_target": "(start, target) of each Commander decision",
+    "consecutive_goals": "consecutive goals (no 'starts' saved: an older run)",
+    "mixed": "(start, target) where 'starts' are saved, else consecutive goals",
+}
+
+
+@dataclass
+class Audit:
+    """Definition 3 on one run: one row per check, and which pairs condition (3) checked."""
+
+    checks: list[dict]
+    reading: str | None  # a READINGS key; None when the run has no episode
+
+    def counts(self, condition: int | None = None) -> dict[str, int]:
+        verdicts = [c["verdict"] for c in self.checks if condition is None or c["condition"] == condition]
+        return {v: verdicts.count(v) for v in ("holds", "violated", "unknown")}
+
+    @property
+    def exit_code(self) -> int:
+        return _exit_of([c["verdict"] for c in self.checks])
+
+
+def audit_run(run, args) -> Audit:
+    """Every check of Definition 3 on a loaded run, with the options of `verify audit` in args
+    (domain, timeout, max_leaves, tau1, tau2, max_epsilon). Each distinct pair is decided once."""
     part = run.partition
     checks: list[dict] = []
 
@@ -169,6 +197,7 @@ def cmd_audit(args) -> int:
     if not run.episodes:
         add(2, "trajectories", "unknown", "goal_sequences.json holds no episode: conditions 2-4 not checked")
     pairs_done: dict[tuple[int, int], defs.PairResult] = {}
+    readings = set()
     for e, ep in enumerate(run.episodes):
         traj = defs.abstract_trajectory(ep.goals)
         of = f"{len(traj)} goals ({len(ep.goals)} Commander decisions)"
@@ -180,14 +209,20 @@ def cmd_audit(args) -> int:
                 trajectory=traj)
         else:
             add(2, f"ep {e} goals", "holds", f"{of}, distinct partitions", episode=e, trajectory=traj)
-        for i, j in zip(traj, traj[1:]):
+        if ep.starts is not None:
+            reading, pairs = "start_target", defs.commander_transitions(ep.starts, ep.goals)
+        else:
+            reading, pairs = "consecutive_goals", defs.consecutive_goals(traj)
+        readings.add(reading)
+        for i, j in pairs:
             if (i, j) not in pairs_done:
                 try:
                     pairs_done[(i, j)] = _pair_result(run, i, j, args)
                 except defs.Unavailable as err:
                     pairs_done[(i, j)] = defs.PairResult("unknown", note=str(err))
             r = pairs_done[(i, j)]
-            add(3, f"ep {e} {i} -> {j}", r.verdict, _pair_detail(r, i, j), episode=e, pair=_pair_json(r, i, j))
+            add(3, f"ep {e} {i} -> {j}", r.verdict, _pair_detail(r, i, j), episode=e, reading=reading,
+                pair=_pair_json(r, i, j))
         if ep.goals:
             if ep.task_goal is None:
                 add(4, f"ep {e} reward", "unknown", "no task_goal saved for this episode", episode=e)
@@ -200,20 +235,122 @@ def cmd_audit(args) -> int:
                 add(4, f"ep {e} reward", "violated" if bad else "holds",
                     f"epsilon = {rb.epsilon:.6g}{limit} on G_{g} (r in [{rb.r_range[0]:.6g}, {rb.r_range[1]:.6g}], "
                     f"reference: {rb.reference})", episode=e, goal=g, epsilon=rb.epsilon, r_range=list(rb.r_range))
+    reading = readings.pop() if len(readings) == 1 else ("mixed" if readings else None)
+    return Audit(checks, reading)
 
-    verdicts = [c["verdict"] for c in checks]
-    counts = {v: verdicts.count(v) for v in ("holds", "violated", "unknown")}
-    code = _exit_of(verdicts)
+
+_OVERALL = {EXIT_HOLDS: "reachability-aware", EXIT_VIOLATED: "NOT reachability-aware", EXIT_UNKNOWN: "undecided"}
+
+
+def cmd_audit(args) -> int:
+    run = load_run(args.run)
+    a = audit_run(run, args)
+    counts, code = a.counts(), a.exit_code
     if args.json:
-        print(json.dumps({"run": str(run.path), "domain": args.domain, "checks": checks,
-                          "summary": counts, "exit_code": code}, indent=2))
+        print(json.dumps({"run": str(run.path), "domain": args.domain, "condition_3_reading": a.reading,
+                          "checks": a.checks, "summary": counts, "exit_code": code}, indent=2))
     else:
-        rows = [[f"({c['condition']})", c["check"], c["verdict"], c["detail"]] for c in checks]
+        rows = [[f"({c['condition']})", c["check"], c["verdict"], c["detail"]] for c in a.checks]
         print(_table(rows))
-        overall = {EXIT_HOLDS: "reachability-aware", EXIT_VIOLATED: "NOT reachability-aware",
-                   EXIT_UNKNOWN: "undecided"}[code]
-        print(f"summary: {len(checks)} checks: {counts['holds']} hold, {counts['violated']} violated, "
-              f"{counts['unknown']} unknown; abstraction {overall} (domain {args.domain})")
+        reading = f"; condition (3) on {READINGS[a.reading]}" if a.reading else ""
+        print(f"summary: {len(a.checks)} checks: {counts['holds']} hold, {counts['violated']} violated, "
+              f"{counts['unknown']} unknown; abstraction {_OVERALL[code]} (domain {args.domain}){reading}")
+    return code
+
+
+# ---------------------------------------------------------------------------------------- history
+def _history_row(step: int, run, a: Audit) -> dict:
+    c3 = a.counts(3)
+    n = sum(c3.values())
+    succ = [ep.success for ep in run.episodes if ep.success is not None]
+    return {"step": step, "boxes": len(run.partition), "condition_3": c3,
+            "fraction_held": c3["holds"] / n if n else None, "success": sum(succ) / len(succ) if succ else None,
+            "condition_3_reading": a.reading, "summary": a.counts(), "exit_code": a.exit_code}
+
+
+def _new_file(path: Path, force: bool) -> Path:
+    """A path this command may write: refused if something is there, unless --force."""
+    if path.is_dir():
+        raise InputError(f"{path}: is a directory; give a file path")
+    if path.exists() and not force:
+        raise InputError(f"{path}: already exists; give --force to overwrite it, or another path")
+    return path
+
+
+def _chart_format(path: Path) -> str:
+    fmt = path.suffix.lstrip(".").lower()
+    if fmt not in ("png", "pdf", "svg"):
+        raise InputError(f"{path}: the chart is written as .png, .pdf or .svg, not {path.suffix or 'without a suffix'}")
+    return fmt
+
+
+def _draw_history(rows: list[dict], path: Path, title: str) -> bool:
+    """Condition (3)'s held / violated / unknown counts against steps, the fraction held on a
+    second axis. False (nothing written) without matplotlib."""
+    try:
+        from matplotlib.figure import Figure  # the Agg canvas, no pyplot: no global backend state
+    except ImportError:
+        return False
+    steps = [r["step"] for r in rows]
+    fig = Figure(figsize=(7.5, 4.2), layout="constrained")
+    ax = fig.add_subplot()
+    for verdict, colour in (("holds", "tab:green"), ("violated", "tab:red"), ("unknown", "tab:gray")):
+        ax.plot(steps, [r["condition_3"][verdict] for r in rows], marker="o", color=colour, label=verdict)
+    ax.set_xlabel("training step")
+    ax.set_ylabel("condition (3) checks")
+    ax.set_ylim(bottom=0)
+    ax.yaxis.get_major_locator().set_params(integer=True)
+    frac = ax.twinx()
+    frac.plot(steps, [math.nan if r["fraction_held"] is None else r["fraction_held"] for r in rows], ls="--",
+              marker=".", color="tab:blue", label="fraction held")
+    frac.set_ylim(0, 1.05)
+    frac.set_ylabel("fraction of condition (3) checks held")
+    handles = ax.get_legend_handles_labels()[0] + frac.get_legend_handles_labels()[0]
+    ax.legend(handles=handles, loc="best", fontsize="small")
+    ax.set_title(title, fontsize="medium")
+    buf = io.BytesIO()
+    fig.savefig(buf, format=_chart_format(path), dpi=120)
+    atomic_write_bytes(path, buf.getvalue())
+    return True
+
+
+def cmd_history(args) -> int:
+    run_dir = Path(args.run)
+    if not run_dir.is_dir():
+        raise RunFormatError(run_dir, "no such run directory" if not run_dir.exists() else "not a directory")
+    snaps = snapshots(run_dir)
+    if not snaps:
+        raise InputError(f"{run_dir / 'snapshots'}: no step_*/ snapshot (saved by an older star, or by an algorithm "
+                         "without a partition); `verify audit` checks the run's final files")
+    out = _new_file(Path(args.out) if args.out else run_dir / "audit_history.png", args.force)
+    _chart_format(out)
+    js = _new_file(Path(args.json) if args.json else out.with_suffix(".json"), args.force)
+    if js.resolve() == out.resolve():
+        raise InputError(f"{js}: --json and --out name the same file")
+    rows = []
+    for step, path in snaps.items():  # in step order
+        run = load_run(path)
+        rows.append(_history_row(step, run, audit_run(run, args)))
+    table = [["step", "boxes", "held", "violated", "unknown", "fraction held", "success"]]
+    for r in rows:
+        c3 = r["condition_3"]
+        table.append([str(r["step"]), str(r["boxes"]), str(c3["holds"]), str(c3["violated"]), str(c3["unknown"]),
+                      "-" if r["fraction_held"] is None else f"{r['fraction_held']:.2f}",
+                      "-" if r["success"] is None else f"{r['success']:.2f}"])
+    print(_table(table))
+    code = rows[-1]["exit_code"]  # the abstraction as training left it
+    readings = sorted({r["condition_3_reading"] for r in rows if r["condition_3_reading"]})
+    try:
+        atomic_write_text(js, json.dumps({"run": str(run_dir), "domain": args.domain, "snapshots": rows,
+                                          "exit_code": code}, indent=2))
+        drawn = _draw_history(rows, out, f"{run_dir.resolve().name}: Definition 3 condition (3) over training "
+                                         f"(domain {args.domain})")
+    except OSError as e:
+        raise InputError(f"{e.filename or js}: cannot write ({e.strerror})") from None
+    print(f"latest (step {rows[-1]['step']}): abstraction {_OVERALL[code]}; condition (3) on "
+          f"{' / '.join(READINGS[k] for k in readings) or 'no pairs'}; wrote {js}" + (f" and {out}" if drawn else ""))
+    if not drawn:
+        print("verify: matplotlib is not installed: no chart (the numbers are in the JSON file)", file=sys.stderr)
     return code
 
 
@@ -458,7 +595,9 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--max-leaves", type=int, default=4096, help="input-splitting budget per check")
         q.add_argument("--tau1", type=float, default=0.7, help="ratio at or above which a part reaches G_j")
         q.add_argument("--tau2", type=float, default=0.01, help="ratio at or below which a part does not")
-        q.add_argument("--json", action="store_true", help="machine-readable output")
+
+    def max_epsilon(q):
+        q.add_argument("--max-epsilon", type=float, default=None, help="fail condition (4) when epsilon exceeds this")
 
     q = sub.add_parser("pair", help="pairwise reachability (Definition 1) for G_I -> G_J")
     q.add_argument("run")
@@ -466,14 +605,26 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--to", type=int, required=True, metavar="J")
     common(q)
     pair_opts(q)
+    q.add_argument("--json", action="store_true", help="machine-readable output")
     q.set_defaults(fn=cmd_pair)
 
     q = sub.add_parser("audit", help="reachability-aware abstraction (Definition 3), condition by condition")
     q.add_argument("run")
     common(q)
     pair_opts(q)
-    q.add_argument("--max-epsilon", type=float, default=None, help="fail condition (4) when epsilon exceeds this")
+    max_epsilon(q)
+    q.add_argument("--json", action="store_true", help="machine-readable output")
     q.set_defaults(fn=cmd_audit)
+
+    q = sub.add_parser("history", help="Definition 3 audited at each snapshot of a run, tabulated and charted")
+    q.add_argument("run")
+    common(q)
+    pair_opts(q)
+    max_epsilon(q)
+    q.add_argument("--out", metavar="PATH.png", help="the chart (.png, .pdf or .svg; default RUN/audit_history.png)")
+    q.add_argument("--json", metavar="PATH", help="the numbers as JSON (default: beside the chart, suffix .json)")
+    q.add_argument("--force", action="store_true", help="overwrite --out / --json if they exist")
+    q.set_defaults(fn=cmd_history)
 
     q = sub.add_parser("bounds", help="output bounds of a model over a box, one row per domain")
     q.add_argument("model", help="a reach network file (Network.save) or an .onnx file")

@@ -11,6 +11,10 @@ docs/verify.md for each definition as the paper writes it and as it is checked h
   trajectory, not several).
 - `distinct_goals`: condition (2): along that trajectory, distinct goals have disjoint
   abstractions; with disjoint boxes that means no partition index is chosen twice.
+- `commander_transitions`: condition (3)'s pairs, the high-level trajectory's consecutive
+  abstract states: (box holding psi(s) at decision t, box targeted for the next k steps), each
+  moving pair once. `consecutive_goals` is the older reading, for runs saved without the start
+  boxes: consecutive goals of the collapsed trajectory.
 - `pairwise_reachability`: Definition 1 / condition (3) under the forward model F_k:
   F_k(psi, G_j) in G_j for every psi in G_i. Sound (`reach.check`); a violation comes with a
   concrete psi in G_i whose predicted successor, re-evaluated here, lies outside G_j.
@@ -31,8 +35,9 @@ import reach
 from reach import Box, Network
 
 __all__ = [
-    "PartitionReport", "partition_check", "abstract_trajectory", "distinct_goals", "PairResult", "forward_input_box",
-    "pairwise_reachability", "RewardBound", "reward_epsilon", "Unavailable",
+    "PartitionReport", "partition_check", "abstract_trajectory", "distinct_goals", "commander_transitions",
+    "consecutive_goals", "PairResult", "forward_input_box", "pairwise_reachability", "RewardBound", "reward_epsilon",
+    "Unavailable",
 ]
 
 
@@ -146,6 +151,24 @@ def distinct_goals(goals: list[int]) -> list[tuple[int, int, int]]:
 
 
 # ------------------------------------------------------------------------------------ condition 3
+def commander_transitions(starts: list[int], goals: list[int]) -> list[tuple[int, int]]:
+    """(start, target) of every Commander decision that moves, in order, each pair once:
+    starts [0, 0, 1, 2, 2], goals [1, 1, 2, 2, 2] -> [(0, 1), (1, 2)]. Decision t sends the
+    state in G_starts[t] towards G_goals[t] for k steps: exactly the k-step transitions whose
+    Reach^k condition (3) bounds, and the pairs STAR's refinement analyses (its `edges`, less
+    the self-targets). A decision whose target is the box it is in is no transition (by
+    default STAR's Commander does that only in the task goal's box)."""
+    return list(dict.fromkeys((s, g) for s, g in zip(starts, goals) if s != g))
+
+
+def consecutive_goals(trajectory: list[int]) -> list[tuple[int, int]]:
+    """The older reading, for runs saved without start boxes: consecutive goals of the collapsed
+    trajectory, [3, 1, 2] -> [(3, 1), (1, 2)]. It misses the first move (from the initial state's
+    box to the first goal), and pairs two goals even where the state had not reached the first
+    when the second was chosen."""
+    return list(zip(trajectory, trajectory[1:]))
+
+
 def forward_input_box(Gi: Box, Gj: Box) -> Box:
     """The forward model's input set for (psi in G_i, target G_j): G_i x {G_j.lower} x {G_j.upper}."""
     return Box(torch.cat([Gi.lower, Gj.lower, Gj.upper]), torch.cat([Gi.upper, Gj.lower, Gj.upper]))

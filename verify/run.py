@@ -6,8 +6,14 @@
                              psi-space boxes meant to partition the box [low, high]
     RUN/forward_model.pt     a reach.Network (Network.save): input (psi(s), G lower, G upper),
                              3d values; output the predicted psi(s') after k steps, d values
-    RUN/goal_sequences.json  {"episodes": [{"goals": [i0, i1, ...], "final_state_psi": [...],
-                              "task_goal": [...]}, ...]}: partition indices the Commander chose
+    RUN/goal_sequences.json  {"episodes": [{"goals": [i0, i1, ...], "starts": [j0, j1, ...],
+                              "final_state_psi": [...], "task_goal": [...], "success": bool}, ...]}:
+                             per Commander decision the partition index it chose ("goals") and
+                             the index of the box holding psi(s) then ("starts", same length;
+                             absent in older runs); "success" optional
+    RUN/snapshots/step_{step:09d}/  partition.json, forward_model.pt and goal_sequences.json as
+                             they were at the evaluation after `step` training steps (each one
+                             a run directory of its own for `load_run`)
 
 Every problem is a `RunFormatError` whose message starts with the file's path. Nothing here
 executes code from the files: JSON is parsed, the model goes through `reach.Network.load`
@@ -18,6 +24,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,7 +32,8 @@ import torch
 
 from reach import Box, Network, NetworkFormatError
 
-__all__ = ["RunFormatError", "Partition", "Episode", "Run", "load_run", "load_partition", "load_goal_sequences"]
+__all__ = ["RunFormatError", "Partition", "Episode", "Run", "load_run", "load_partition", "load_goal_sequences",
+           "snapshots"]
 
 
 class RunFormatError(ValueError):
@@ -59,9 +67,11 @@ class Partition:
 
 @dataclass
 class Episode:
-    goals: list[int]
+    goals: list[int]  # the Commander's target at each decision
     final_state_psi: list[float] | None
     task_goal: list[float] | None
+    starts: list[int] | None = None  # the box holding psi(s) at each decision; None in older runs
+    success: bool | None = None
 
 
 @dataclass
@@ -143,12 +153,18 @@ def load_goal_sequences(path: str | Path, partition: Partition) -> list[Episode]
     for e, ep in enumerate(d["episodes"]):
         if not isinstance(ep, dict) or not isinstance(ep.get("goals"), list):
             raise RunFormatError(path, f"episode {e} must be an object with a 'goals' list")
-        goals = ep["goals"]
-        for g in goals:
-            if not isinstance(g, int) or isinstance(g, bool):
-                raise RunFormatError(path, f"episode {e}: goal {g!r} is not a partition index")
-            if not 0 <= g < len(partition):
-                raise RunFormatError(path, f"episode {e}: goal {g} is not a partition index (the partition has {len(partition)} boxes)")
+        goals = _indices(path, e, "goal", ep["goals"], partition)
+        starts = ep.get("starts")
+        if starts is not None:
+            if not isinstance(starts, list):
+                raise RunFormatError(path, f"episode {e}: 'starts' must be a list of partition indices")
+            starts = _indices(path, e, "start", starts, partition)
+            if len(starts) != len(goals):
+                raise RunFormatError(path, f"episode {e}: {len(starts)} starts for {len(goals)} goals "
+                                           "(one start box per Commander decision)")
+        success = ep.get("success")
+        if success is not None and not isinstance(success, bool):
+            raise RunFormatError(path, f"episode {e}: success must be true or false, got {json.dumps(success)[:40]}")
         fin = ep.get("final_state_psi")
         task = ep.get("task_goal")
         fin = _numbers(path, f"episode {e} final_state_psi", fin, partition.dim) if fin is not None else None
@@ -160,8 +176,18 @@ def load_goal_sequences(path: str | Path, partition: Partition) -> list[Episode]
                 raise RunFormatError(
                     path, f"episode {e} task_goal has {len(task)} values; expected 1 to {partition.dim} "
                     "(the goal's coordinates are the first psi coordinates)")
-        out.append(Episode(goals, fin, task))
+        out.append(Episode(goals, fin, task, starts, success))
     return out
+
+
+def _indices(path, e: int, what: str, v: list, partition: Partition) -> list[int]:
+    for g in v:
+        if not isinstance(g, int) or isinstance(g, bool):
+            raise RunFormatError(path, f"episode {e}: {what} {g!r} is not a partition index")
+        if not 0 <= g < len(partition):
+            raise RunFormatError(path, f"episode {e}: {what} {g} is not a partition index "
+                                       f"(the partition has {len(partition)} boxes)")
+    return v
 
 
 def load_model(path: str | Path, partition: Partition | None = None) -> Network:
@@ -199,3 +225,16 @@ def load_run(run_dir: str | Path, *, need_model: bool = True, need_goals: bool =
         if not isinstance(config, dict):
             raise RunFormatError(run_dir / "config.json", "expected a JSON object")
     return Run(run_dir, partition, model, episodes, config)
+
+
+def snapshots(run_dir: str | Path) -> dict[int, Path]:
+    """The run's snapshot directories by training step, in step order (empty if it has none)."""
+    root = Path(run_dir) / "snapshots"
+    if not root.is_dir():
+        return {}
+    found = {}
+    for p in root.iterdir():
+        m = re.fullmatch(r"step_([0-9]+)", p.name)
+        if m and p.is_dir():
+            found[int(m.group(1))] = p
+    return dict(sorted(found.items()))

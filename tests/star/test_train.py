@@ -72,6 +72,30 @@ def test_run_directory_holds_what_verify_audits(tmp_path):
     assert cfg["sources"]["refine.tau1"] == "paper Table 3"
 
 
+def test_every_evaluation_leaves_a_snapshot_and_the_start_boxes(tmp_path):
+    """What `verify history` reads: one snapshot per evaluation (log.csv row), the latest byte
+    for byte the top-level files, and per Commander decision its start box beside its target."""
+    from verify.run import load_run, snapshots
+
+    out = tmp_path / "run"
+    tr = Trainer(_cfg(steps=1000), out, progress=False, tensorboard=False).learn()
+    snaps = snapshots(out)
+    assert list(snaps) == [r["step"] for r in tr.rows] and len(snaps) >= 2
+    latest = snaps[max(snaps)]
+    assert latest.name == f"step_{max(snaps):09d}"
+    for f in ("partition.json", "forward_model.pt", "goal_sequences.json"):
+        assert (latest / f).read_bytes() == (out / f).read_bytes(), f
+    for step, path in snaps.items():
+        run = load_run(path)  # verify's own checks: starts are partition indices, one per goal
+        assert run.episodes and all(ep.starts is not None and len(ep.starts) == len(ep.goals) > 0
+                                    for ep in run.episodes), step
+    # the first decision of an evaluation episode starts where the eval env put the agent
+    env = gym.make("PointMaze-v0", goal_mode="eval")
+    obs, _ = env.reset(seed=10_000 + tr.cfg.run.seed, options={"goal_mode": "eval"})
+    ep0 = json.loads((out / "goal_sequences.json").read_text())["episodes"][0]
+    assert ep0["starts"][0] == tr.agent.partition.lookup(obs[tr.agent.psi_idx])
+
+
 def test_resume_continues_steps_and_buffers(tmp_path):
     full = Trainer(_cfg(steps=1500), tmp_path / "full", progress=False).learn()
     Trainer(_cfg(steps=1000), tmp_path / "cut", progress=False).learn()  # "killed" after 1000 steps

@@ -99,3 +99,15 @@ def test_ratio_volumes_split_g_i_by_leaf_verdict():
     assert r.verdict == "violated"
     assert math.isclose(sum(r.volumes.values()), 1.0, rel_tol=1e-9)
     assert r.volumes.get("reach", 0.0) >= 0.4 and r.volumes.get("no_reach", 0.0) >= 0.4
+
+
+def test_condition_3_pairs_are_the_moving_decisions_start_to_target_each_once():
+    from verify.definitions import commander_transitions, consecutive_goals
+
+    # a target re-issued over two k-step windows is one pair; staying in the goal's box is none
+    assert commander_transitions([0, 0, 1, 2, 2], [1, 1, 2, 2, 2]) == [(0, 1), (1, 2)]
+    assert commander_transitions([3, 3], [3, 3]) == []
+    # the older reading misses the first move and pairs goals the state was never between
+    assert consecutive_goals(abstract_trajectory([1, 1, 2, 2, 2])) == [(1, 2)]
+    assert commander_transitions([1, 1, 2, 3], [0, 0, 3, 3]) == [(1, 0), (2, 3)]
+    assert consecutive_goals(abstract_trajectory([0, 0, 3, 3])) == [(0, 3)]
