@@ -44,25 +44,30 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _steps(s) -> int:
+def _flag(flag: str, key: str, value):
+    """The value of a flag that sets one config key, checked by that key's rule."""
+    from .config import ConfigError, read_value
     try:
-        v = float(s)
-    except (TypeError, ValueError):
-        raise _Fail(f"--steps: {s!r} is not a number", 2) from None
-    if v <= 0 or v != int(v):
-        raise _Fail(f"--steps: {s!r} must be a positive whole number", 2)
-    return int(v)
+        return read_value(key, value)
+    except ConfigError as e:
+        raise _Fail(f"{flag}: {e}", 2) from None
+
+
+def _steps(s) -> int:
+    return _flag("--steps", "run.steps", s)
 
 
 def _build_config(a):
     import envs
-    from .config import Config, ConfigError
+    from .config import Config, ConfigError, ConfigFileError
     if a.env not in envs.ENV_IDS:
         raise _Fail(f"--env: unknown environment {a.env!r}; choose one of {', '.join(envs.ENV_IDS)}", 2)
     try:
         cfg = Config.from_file(a.config, env_id=a.env, algo=a.algo) if a.config else Config.for_env(a.env, a.algo)
-    except ConfigError as e:
+    except ConfigFileError as e:  # unreadable or unparsable: a bad file
         raise _Fail(str(e), 3) from None
+    except ConfigError as e:  # a bad key or value in it
+        raise _Fail(f"{a.config}: {e}" if a.config else str(e), 2) from None
     over = {}
     for kv in a.set:
         if "=" not in kv:
@@ -70,10 +75,7 @@ def _build_config(a):
         k, v = kv.split("=", 1)
         over[k.strip()] = v.strip()
     if a.domain is not None:
-        import reach
-        if a.domain not in reach.DOMAINS:
-            raise _Fail(f"--domain: unknown domain {a.domain!r}; available: {', '.join(sorted(reach.DOMAINS))}", 2)
-        over["refine.domain"] = a.domain
+        over["refine.domain"] = _flag("--domain", "refine.domain", a.domain)
     if a.steps is not None:
         over["run.steps"] = _steps(a.steps)
     if a.seed is not None:

@@ -9,22 +9,36 @@ star-iclr2024.tex, "paper App. X" its text, "reference code" the authors' code (
 shared/reference/STAR-REFERENCE.md), "ours" a value the paper does not give. Where paper and
 code disagree the paper's value is the default and the code's is one setting away; the choices
 are listed in docs/star.md.
+
+Every value is checked against its rule in `RULES` (allowed names, numeric ranges) and the rules
+between fields in `CROSS_RULES` by `Config.validate`, which every builder above calls last: a
+typo or an out-of-range value is a `ConfigError` naming the key, the value and what is allowed,
+before step 1.
 """
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Iterable
+
+from reach.bab import RATIO_DENOMINATORS, SPLITS
 
 __all__ = ["TD3Config", "TutorConfig", "CommanderConfig", "ForwardModelConfig", "RefineConfig", "HRACConfig",
-           "SACConfig", "LessonConfig", "RunConfig", "Config", "SOURCES", "ConfigError"]
+           "SACConfig", "LessonConfig", "RunConfig", "Config", "SOURCES", "RULES", "CROSS_RULES", "read_value",
+           "ConfigError", "ConfigFileError"]
 
 
 class ConfigError(ValueError):
     """A bad key or value in a config file or an override."""
+
+
+class ConfigFileError(ConfigError):
+    """A config file that cannot be read or parsed (its keys and values are not the problem)."""
 
 
 @dataclass
@@ -172,6 +186,199 @@ class RunConfig:
     flush_denormal: bool = True       # subnormal floats flushed to zero in training (docs/star.md)
 
 
+# ----------------------------------------------------------------------------- the rules
+# What each field allows, checked by `Config.validate`. Ranges follow what a field means (a
+# probability in [0, 1], a discount in [0, 1), a rate > 0, a count >= 1 where 0 would silently
+# do nothing, >= 0 where 0 means "none"); where its meaning gives no bound the rule asks only
+# for a finite number. Names that a registry owns (domains, algorithms, env ids) are read from
+# it when the check runs, so that a domain registered with `reach.register_domain` is accepted.
+
+@dataclass(frozen=True)
+class OneOf:
+    """A name from `names`: a tuple, or a function that reads a registry when the check runs."""
+    names: tuple[str, ...] | Callable[[], Iterable[str]]
+
+    def choices(self) -> tuple[str, ...]:
+        return tuple(self.names()) if callable(self.names) else self.names
+
+    def ok(self, value: Any) -> bool:
+        return isinstance(value, str) and value in self.choices()
+
+    def allowed(self) -> str:
+        return "one of " + ", ".join(self.choices())
+
+
+@dataclass(frozen=True)
+class Number:
+    """A finite number (a whole one if `whole`) in [lo, hi], each end open if asked."""
+    lo: float = -math.inf
+    hi: float = math.inf
+    lo_open: bool = False
+    hi_open: bool = False
+    whole: bool = False
+
+    def ok(self, value: Any) -> bool:
+        if isinstance(value, bool) or not isinstance(value, int if self.whole else (int, float)):
+            return False
+        if isinstance(value, float) and not math.isfinite(value):
+            return False
+        return ((value > self.lo if self.lo_open else value >= self.lo)
+                and (value < self.hi if self.hi_open else value <= self.hi))
+
+    def allowed(self) -> str:
+        kind = "a whole number" if self.whole else "a finite number"
+        lo, hi = _num(self.lo), _num(self.hi)
+        if self.lo > -math.inf and self.hi < math.inf:
+            return f"{kind} in {'(' if self.lo_open else '['}{lo}, {hi}{')' if self.hi_open else ']'}"
+        if self.lo > -math.inf:
+            return f"{kind} {'>' if self.lo_open else '>='} {lo}"
+        if self.hi < math.inf:
+            return f"{kind} {'<' if self.hi_open else '<='} {hi}"
+        return kind
+
+
+@dataclass(frozen=True)
+class Layers:
+    """Hidden layer widths: a non-empty tuple of whole numbers >= 1."""
+
+    def ok(self, value: Any) -> bool:
+        return (isinstance(value, tuple) and len(value) > 0
+                and all(isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in value))
+
+    def allowed(self) -> str:
+        return "one or more layer widths >= 1, e.g. 64,64"
+
+
+@dataclass(frozen=True)
+class Flag:
+    def ok(self, value: Any) -> bool:
+        return isinstance(value, bool)
+
+    def allowed(self) -> str:
+        return "true or false"
+
+
+@dataclass(frozen=True)
+class Matches:
+    """A string matching `pattern` in full."""
+    pattern: str
+    description: str
+
+    def ok(self, value: Any) -> bool:
+        return isinstance(value, str) and re.fullmatch(self.pattern, value) is not None
+
+    def allowed(self) -> str:
+        return self.description
+
+
+Rule = OneOf | Number | Layers | Flag | Matches
+
+
+def _num(x: float) -> str:
+    return str(x) if isinstance(x, int) else f"{x:g}"
+
+
+def _domains() -> list[str]:
+    import reach
+    return sorted(reach.DOMAINS)
+
+
+def _algos() -> list[str]:
+    from .algos import ALGOS  # here, not at the top: star.algos imports this module
+    return list(ALGOS)
+
+
+def _env_ids() -> list[str]:
+    from envs.spec import ORACLES
+    return list(ORACLES)
+
+
+FINITE = Number()
+NONNEG = Number(0)
+POSITIVE = Number(0, lo_open=True)            # learning rates, thresholds, scales that must act
+PROB = Number(0, 1)                           # probabilities
+DISCOUNT = Number(0, 1, hi_open=True)         # gamma in [0, 1)
+SOFT = Number(0, 1, lo_open=True)             # (0, 1]: Polyak rates tau, decay factors, ratios
+COUNT = Number(1, whole=True)                 # sizes and periods, where 0 makes no sense
+COUNT0 = Number(0, whole=True)                # counts where 0 means "none"
+LAYERS, FLAG = Layers(), Flag()
+
+_TD3 = {
+    "hidden": LAYERS, "actor_lr": POSITIVE, "critic_lr": POSITIVE, "buffer_size": COUNT, "batch_size": COUNT,
+    "tau": SOFT, "gamma": DISCOUNT, "policy_freq": COUNT, "expl_noise": NONNEG, "policy_noise": NONNEG,
+    "noise_clip": NONNEG, "reward_scale": NONNEG, "critic_loss": OneOf(("mse", "huber")),
+    "critic_weight_decay": NONNEG, "updates_per_step": POSITIVE, "bf16": FLAG,
+}
+_SAC = {
+    "hidden": LAYERS, "actor_lr": POSITIVE, "critic_lr": POSITIVE, "alpha": NONNEG, "learn_alpha": FLAG,
+    "alpha_lr": POSITIVE, "target_entropy_scale": FINITE, "buffer_size": COUNT, "batch_size": COUNT,
+    "tau": SOFT, "gamma": DISCOUNT, "reward_scale": NONNEG, "updates_per_step": POSITIVE,
+}
+RULES: dict[type, dict[str, Rule]] = {
+    TD3Config: _TD3,
+    TutorConfig: {**_TD3, "correction": FLAG, "correction_samples": COUNT0,
+                  "correction_dtype": OneOf(("bfloat16", "float32"))},
+    CommanderConfig: {  # lr is a tabular step (q += lr * td): past 1 it overshoots the target
+        "k": COUNT, "lr": SOFT, "gamma": DISCOUNT, "epsilon_start": PROB, "epsilon_min": PROB,
+        "epsilon_decay": SOFT, "epsilon_schedule": OneOf(("multiplicative", "linear")),
+        "reward": OneOf(("paper", "code")), "goal_conditioned": FLAG, "transfer": OneOf(("paper", "code")),
+        "restrict_exploration": FLAG, "restrict_greedy": FLAG, "avoid_no_reach": FLAG,
+        "self_target": OneOf(("goal_box", "always")), "goal_box_target": OneOf(("goal", "centre")),
+        "buffer_size": COUNT,
+    },
+    ForwardModelConfig: {
+        "hidden": LAYERS, "lr": POSITIVE, "batch_size": COUNT, "epochs": COUNT, "min_updates": COUNT0,
+        "min_pair_steps": COUNT, "max_samples_per_pair": COUNT, "stability_window": COUNT,
+        "stability_sigma": POSITIVE, "stability": OneOf(("paper", "code")),
+    },
+    RefineConfig: {
+        "domain": OneOf(_domains), "tau1": SOFT, "tau2": DISCOUNT, "min_volume_ratio": SOFT,
+        "max_depth": COUNT0, "split": OneOf(SPLITS), "ratio_denominator": OneOf(RATIO_DENOMINATORS),
+        "max_boxes": COUNT, "split_mode": OneOf(("two", "leaves")), "min_support": COUNT0, "reanalyse": FLAG,
+    },
+    HRACConfig: {
+        "hidden": LAYERS, "embedding_dim": COUNT, "lr": POSITIVE, "margin_pos": NONNEG, "margin_neg": NONNEG,
+        "goal_loss_coeff": NONNEG, "adjacency_steps": COUNT, "train_every": COUNT, "train_batches": COUNT,
+    },
+    SACConfig: _SAC,
+    LessonConfig: {
+        "c": COUNT, "latent_dim": COUNT, "subgoal_bound": POSITIVE, "low_reward_scale": NONNEG,
+        "phi_hidden": LAYERS, "phi_lr": POSITIVE, "phi_batch_size": COUNT, "phi_warmup": COUNT0,
+        "phi_margin": POSITIVE, "phi_buffer_size": COUNT, "phi_input": OneOf(("full", "no_time")),
+    },
+    RunConfig: {
+        "env_id": OneOf(_env_ids), "algo": OneOf(_algos), "steps": Number(1, 10**10, whole=True),
+        "seed": Number(0, 2**32 - 1, whole=True),  # numpy and gymnasium take seeds >= 0
+        "start_steps": COUNT0, "eval_every": COUNT, "eval_episodes": COUNT, "checkpoint_every": COUNT,
+        "goal_sequence_episodes": COUNT0, "l": COUNT,
+        "device": Matches(r"cpu|cuda(:\d+)?", "cpu, cuda or cuda:N"), "threads": COUNT, "flush_denormal": FLAG,
+    },
+}
+
+# Rules between fields: (keys, what must hold of their values, the rule in words).
+CROSS_RULES: list[tuple[tuple[str, ...], Callable[..., bool], str]] = [
+    (("commander.epsilon_min", "commander.epsilon_start"), lambda lo, hi: lo <= hi,
+     "epsilon_min must be at most epsilon_start"),
+]
+
+
+def _not_allowed(key: str, value: Any, rule: Rule) -> ConfigError:
+    return ConfigError(f"config key {key!r}: {value!r} is not allowed; expected {rule.allowed()}")
+
+
+def read_value(key: str, value: Any) -> Any:
+    """`value` read for the dotted `key` as `--set` reads it, and checked against the key's rule
+    (not against other fields); ConfigError if the key is unknown or the value not allowed. For a
+    command-line flag that sets one key."""
+    cfg = Config()
+    cfg._set(key, value)
+    section, _, name = key.partition(".")
+    value, rule = _get(cfg, key), RULES[type(getattr(cfg, section))][name]
+    if not rule.ok(value):
+        raise _not_allowed(key, value, rule)
+    return value
+
+
 @dataclass
 class Config:
     run: RunConfig = field(default_factory=RunConfig)
@@ -192,14 +399,14 @@ class Config:
         cfg.run.env_id, cfg.run.algo = env_id, algo
         for key, (value, _src) in ENV_OVERRIDES.get(env_id, {}).items():
             cfg._set(key, value)
-        return cfg
+        return cfg.validate()
 
     def override(self, values: dict[str, Any]) -> "Config":
         """A copy with dotted (or nested-dict) keys replaced; values are coerced to the field's type."""
-        new = Config.from_dict(self.to_dict())
+        new = Config._unchecked(self.to_dict())
         for key, value in _flatten(values).items():
             new._set(key, value)
-        return new
+        return new.validate()
 
     @classmethod
     def from_file(cls, path: str | Path, env_id: str | None = None, algo: str | None = None) -> "Config":
@@ -209,13 +416,13 @@ class Config:
         try:
             text = path.read_text()
         except OSError as e:
-            raise ConfigError(f"cannot read config file {path}: {e.strerror}") from None
+            raise ConfigFileError(f"cannot read config file {path}: {e.strerror}") from None
         try:
             data = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
         except (json.JSONDecodeError, tomllib.TOMLDecodeError) as e:
-            raise ConfigError(f"{path}: not valid {'TOML' if path.suffix == '.toml' else 'JSON'}: {e}") from None
+            raise ConfigFileError(f"{path}: not valid {'TOML' if path.suffix == '.toml' else 'JSON'}: {e}") from None
         if not isinstance(data, dict):
-            raise ConfigError(f"{path}: the top level must be a table/object, got {type(data).__name__}")
+            raise ConfigFileError(f"{path}: the top level must be a table/object, got {type(data).__name__}")
         flat = _flatten(data)
         env = env_id or flat.get("run.env_id", "AntMaze-v0")
         base = cls.for_env(env, algo or flat.get("run.algo", "star"))
@@ -229,10 +436,26 @@ class Config:
 
     @classmethod
     def from_dict(cls, d: dict) -> "Config":
-        cfg = cls()
-        for key, value in _flatten(d).items():
-            cfg._set(key, value)
-        return cfg
+        return cls._unchecked(d).validate()
+
+    def validate(self) -> "Config":
+        """Check every value against its rule in `RULES`, then `CROSS_RULES`; raises ConfigError
+        naming the first bad key, its value and what is allowed. Returns self."""
+        for part in dataclasses.fields(self):
+            obj = getattr(self, part.name)
+            rules = RULES[type(obj)]
+            for f in dataclasses.fields(obj):
+                key, value = f"{part.name}.{f.name}", getattr(obj, f.name)
+                if f.name not in rules:  # a field added without its rule: the programmer's error
+                    raise TypeError(f"star.config: {key} has no rule in RULES[{type(obj).__name__}]")
+                if not rules[f.name].ok(value):
+                    raise _not_allowed(key, value, rules[f.name])
+        for keys, holds, rule in CROSS_RULES:
+            values = [_get(self, k) for k in keys]
+            if not holds(*values):
+                given = " and ".join(f"{k!r} = {v!r}" for k, v in zip(keys, values))
+                raise ConfigError(f"config keys {given}: {rule}")
+        return self
 
     def sources(self) -> dict[str, str]:
         """Dotted key -> where its current value comes from."""
@@ -249,6 +472,14 @@ class Config:
         return out
 
     # ----------------------------------------------------------------------------- internals
+    @classmethod
+    def _unchecked(cls, d: dict) -> "Config":
+        """`d`'s values set and coerced, not yet validated: only for a builder that validates last."""
+        cfg = cls()
+        for key, value in _flatten(d).items():
+            cfg._set(key, value)
+        return cfg
+
     def _set(self, key: str, value: Any) -> None:
         section, _, name = key.partition(".")
         obj = getattr(self, section, None)
@@ -257,34 +488,58 @@ class Config:
         fields = {f.name: f for f in dataclasses.fields(obj)}
         if name not in fields:
             raise ConfigError(f"unknown config key {key!r}; {section} has: {', '.join(fields)}")
-        setattr(obj, name, _coerce(key, fields[name].type, value))
+        typ = fields[name].type
+        typ = typ if isinstance(typ, str) else getattr(typ, "__name__", str(typ))
+        try:
+            setattr(obj, name, _coerce(typ, value))
+        except (TypeError, ValueError, OverflowError):
+            rule = RULES.get(type(obj), {}).get(name)
+            expected = f"; expected {rule.allowed()}" if rule is not None else ""
+            raise ConfigError(f"config key {key!r}: cannot read {value!r} as {typ}{expected}") from None
 
 
-def _coerce(key: str, typ: Any, value: Any) -> Any:
-    typ = typ if isinstance(typ, str) else getattr(typ, "__name__", str(typ))
-    try:
-        if typ == "bool":
-            if isinstance(value, str):
-                if value.lower() not in ("true", "false", "1", "0"):
-                    raise ValueError
-                return value.lower() in ("true", "1")
-            return bool(value)
-        if typ == "int":
-            f = float(value)
-            if f != int(f):
+def _coerce(typ: str, value: Any) -> Any:
+    """`value` (a string from the command line, or a JSON/TOML value) as the field type `typ`
+    names; TypeError or ValueError if it is not one. Ranges are `Config.validate`'s business."""
+    if typ == "bool":
+        if isinstance(value, str):
+            if value.lower() not in ("true", "false", "1", "0"):
                 raise ValueError
-            return int(f)  # "5e6" is an int on the command line
-        if typ == "float":
-            return float(value)
-        if typ == "str":
-            return str(value)
-        if typ.startswith("tuple"):
-            if isinstance(value, str):
-                value = [v for v in value.replace("(", "").replace(")", "").split(",") if v.strip()]
-            return tuple(int(v) for v in value)
-    except (TypeError, ValueError):
-        raise ConfigError(f"config key {key!r}: cannot read {value!r} as {typ}") from None
+            return value.lower() in ("true", "1")
+        if isinstance(value, bool) or value in (0, 1):
+            return bool(value)
+        raise ValueError
+    if typ == "int":
+        return _whole(value)
+    if typ == "float":
+        if isinstance(value, bool):
+            raise ValueError
+        return float(value)
+    if typ == "str":
+        return str(value)
+    if typ.startswith("tuple"):
+        if isinstance(value, str):
+            value = [v for v in value.replace("(", "").replace(")", "").split(",") if v.strip()]
+        return tuple(_whole(v) for v in value)
     return value
+
+
+def _whole(value: Any) -> int:
+    """An int from an int, a whole float, or a string of either ("5e6" is an int on the command
+    line); ValueError for 2.5, nan, inf, or a float past 2**53 (not read exactly: "1e30")."""
+    if isinstance(value, bool):
+        raise ValueError
+    if isinstance(value, int):
+        return value
+    if isinstance(value, str):
+        try:
+            return int(value)  # exact, however long
+        except ValueError:
+            pass
+    f = float(value)
+    if not f.is_integer() or abs(f) > 2**53:
+        raise ValueError
+    return int(f)
 
 
 def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
@@ -354,13 +609,14 @@ _POINT = {
     "run.steps": (200_000, _POINT_SRC),
     "run.eval_every": (5000, _POINT_SRC),
     "run.start_steps": (2000, _POINT_SRC),
-    "forward_model.min_pair_steps": (50, _POINT_SRC),
+    "forward_model.min_pair_steps": (30, _POINT_SRC + "; the first cross pairs ready by 10-15k steps"),
     "forward_model.stability_sigma": (25.0, _POINT_SRC + "; a transition's squared error per coordinate "
                                       "under 25, i.e. RMS 5 per coordinate (the success radius), 5 sqrt(d) in norm"),
     "forward_model.epochs": (3, _POINT_SRC),
     "forward_model.min_updates": (240, "ours: point twin; the paper's 3-5 epochs at batch 64 over its >= 5000 "
                                   "transitions per pair are >= 235 Adam steps a round, the twin's 50 give 3"),
-    "commander.epsilon_decay": (0.995, _POINT_SRC),
+    "commander.epsilon_decay": (0.998, _POINT_SRC + "; epsilon 0.19 at 25k steps, 0.01 from 69k: new boxes "
+                                "are still explored when the first pairs are refined (0.995 hit 0.01 at 27k)"),
     "commander.lr": (0.1, _POINT_SRC),
     "hrac.train_every": (5000, _POINT_SRC),
     "lesson_low.hidden": ((64, 64), _POINT_SRC),
