@@ -9,7 +9,7 @@ import json
 import sys
 from pathlib import Path
 
-DEMO_STEPS = 25_000
+DEMO_STEPS = 30_000
 
 
 class _Fail(Exception):

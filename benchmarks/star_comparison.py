@@ -1,0 +1,142 @@
+"""The point twins' comparison (issue "STAR's refinement loop, made right"): every run found under
+the given folders (their log.csv and config.json), grouped by env x algo.
+
+    python3 benchmarks/star_comparison.py runs/base80k runs/star80k [--audit] [--tag _80k]
+
+Per run: the mean success over the evaluations of the last 40% of the run ("late"), and over
+the middle 20% and the last 20% (a late collapse is the last 20% below the middle 20%); per
+env x algo: the per-seed lates and their mean +- std. STAR's targets are checked (late >= 0.9 /
+0.8 / 0.7 on PointMaze / PointFall / PointMazeCam, no seed below 0.6, no late collapse, ahead of
+every baseline on at least two tasks). With --audit, `verify history` runs on every STAR and
+GARA run and the final evaluation's condition-3 checks are counted (Definition 3: the fraction
+of the Commander's (start, target) transitions on its evaluation trajectories that hold).
+
+Prints markdown tables; writes benchmarks/results/star_comparison{tag}.json and, through
+`star plot`, one learning-curve figure per env (mean +- std over seeds, one colour per algo) in
+benchmarks/results/star_comparison{tag}/.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import statistics
+import subprocess
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+TARGETS = {"PointMaze-v0": 0.9, "PointFall-v0": 0.8, "PointMazeCam-v0": 0.7}
+ORDER = ["star", "gara", "hiro", "hrac", "lesson"]
+
+
+def _mean(xs):
+    return sum(xs) / len(xs) if xs else float("nan")
+
+
+def run_summary(log: Path) -> dict:
+    cfg = json.loads((log.parent / "config.json").read_text())["config"]["run"]
+    rows = list(csv.DictReader(open(log)))
+    succ = [float(r["success"]) for r in rows]
+    n = len(succ)
+    late = succ[n - max(1, round(0.4 * n)):]
+    mid = succ[int(0.4 * n):int(0.6 * n)] or succ[n // 2:n // 2 + 1]
+    last = succ[n - max(1, round(0.2 * n)):]
+    last_row = rows[-1] if rows else {}
+    return {"run": str(log.parent), "env": cfg["env_id"], "algo": cfg["algo"], "seed": cfg["seed"],
+            "steps": int(float(last_row.get("step", 0))), "evaluations": n, "success": succ,
+            "late": _mean(late), "middle20": _mean(mid), "last20": _mean(last),
+            "collapse": _mean(last) < _mean(mid), "boxes": last_row.get("boxes"),
+            "analysed_pairs": last_row.get("analysed_pairs"), "splits": last_row.get("splits")}
+
+
+def audit(run: str, domain: str) -> dict | None:
+    js = Path(run) / "audit_history.json"
+    p = subprocess.run([sys.executable, "-m", "verify", "history", run, "--domain", domain, "--force",
+                        "--out", str(Path(run) / "audit_history.png"), "--json", str(js)],
+                       cwd=ROOT, capture_output=True, text=True)
+    if not js.exists():
+        print(f"verify history {run}: {p.stderr.strip()[-300:]}", file=sys.stderr)
+        return None
+    snaps = json.loads(js.read_text())["snapshots"]
+    return snaps[-1] if snaps else None
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("roots", nargs="+")
+    ap.add_argument("--audit", action="store_true", help="run verify history on the STAR and GARA runs")
+    ap.add_argument("--domain", default="deeppoly", help="domain of the audit (verify's default)")
+    ap.add_argument("--tag", default="")
+    ap.add_argument("--no-plot", action="store_true")
+    a = ap.parse_args(argv)
+    runs = [run_summary(log) for r in a.roots for log in sorted(Path(r).glob("*/log.csv"))]
+    groups = defaultdict(list)
+    for r in runs:
+        groups[(r["env"], r["algo"])].append(r)
+    if a.audit:
+        for r in runs:
+            if r["algo"] in ("star", "gara"):
+                r["audit_final"] = audit(r["run"], a.domain)
+
+    envs = sorted({e for e, _ in groups}, key=lambda e: list(TARGETS).index(e) if e in TARGETS else 99)
+    table = {}
+    print("| env | algo | seeds | late success per seed (last 40% of evaluations) | mean +- std | late collapses |")
+    print("|---|---|---|---|---|---|")
+    for env in envs:
+        for algo in sorted({al for e, al in groups if e == env}, key=lambda x: ORDER.index(x) if x in ORDER else 9):
+            rs = sorted(groups[(env, algo)], key=lambda r: r["seed"])
+            lates = [r["late"] for r in rs]
+            sd = statistics.stdev(lates) if len(lates) > 1 else 0.0
+            table[(env, algo)] = (_mean(lates), sd, lates)
+            print(f"| {env} | {algo.upper()} | {','.join(str(r['seed']) for r in rs)} | "
+                  f"{' '.join(f'{x:.2f}' for x in lates)} | {_mean(lates):.2f} +- {sd:.2f} | "
+                  f"{sum(r['collapse'] for r in rs)} of {len(rs)} |")
+    print()
+    print("| env | algo | seed | steps | boxes | analysed pairs | splits | final audit: cond. 3 held / violated / unknown |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in sorted(runs, key=lambda r: (envs.index(r["env"]), ORDER.index(r["algo"]) if r["algo"] in ORDER else 9, r["seed"])):
+        if r["algo"] not in ("star", "gara"):
+            continue
+        au = r.get("audit_final")
+        c3 = (au or {}).get("condition_3") or {}
+        cell = "-" if not au else (f"{c3.get('holds', 0)} / {c3.get('violated', 0)} / {c3.get('unknown', 0)}"
+                                   + (f" ({au['fraction_held']:.2f})" if au.get("fraction_held") is not None else ""))
+        print(f"| {r['env']} | {r['algo'].upper()} | {r['seed']} | {r['steps']} | {r['boxes']} | "
+              f"{r['analysed_pairs']} | {r['splits']} | {cell} |")
+    print()
+    verdicts = {}
+    ahead = 0
+    for env in envs:
+        if (env, "star") not in table:
+            continue
+        m, _, lates = table[(env, "star")]
+        base = {al: table[(env, al)][0] for e, al in table if e == env and al != "star"}
+        is_ahead = bool(base) and all(m > v for v in base.values())
+        ahead += is_ahead
+        coll = sum(r["collapse"] for r in groups[(env, "star")])
+        verdicts[env] = {"target": TARGETS.get(env), "mean": m, "met": m >= TARGETS.get(env, 0),
+                         "min_seed": min(lates), "no_seed_below_0.6": min(lates) >= 0.6,
+                         "late_collapses": coll, "ahead_of_every_baseline": is_ahead,
+                         "best_baseline": max(base.items(), key=lambda kv: kv[1]) if base else None}
+        print(f"- STAR on {env}: late {m:.2f} (target {TARGETS.get(env)}: {'met' if verdicts[env]['met'] else 'missed'}), "
+              f"lowest seed {min(lates):.2f}, {coll} late collapse(s), "
+              f"{'ahead of' if is_ahead else 'not ahead of'} every baseline"
+              + (f" (best baseline {verdicts[env]['best_baseline'][0].upper()} {verdicts[env]['best_baseline'][1]:.2f})" if base else ""))
+    print(f"- STAR ahead of every baseline on {ahead} of {len(verdicts)} tasks (target: at least 2)")
+    out = ROOT / "benchmarks" / "results" / f"star_comparison{a.tag}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"roots": a.roots, "runs": runs, "star": verdicts,
+                               "star_ahead_on": ahead}, indent=1))
+    print(f"\nwrote {out}")
+    if not a.no_plot:
+        for env in envs:
+            dirs = [r["run"] for r in runs if r["env"] == env]
+            subprocess.run([sys.executable, "-m", "star", "plot", *dirs, "--out",
+                            str(out.with_suffix("") / env)], cwd=ROOT, check=False)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
