@@ -9,6 +9,8 @@
     RUN/qtable.npy           the Commander's Q[start, goal box, target] (goal axis of size 1 if
                              the Commander is not goal-conditioned)
     RUN/visits.npy           how often the Commander targeted each box (Figure 3's colours)
+    RUN/refinements.json     {"events": [...]}: every pair the refinement analysed so far (step, start,
+                             target, verdict, the parts' verdicts, children, support, why not split)
     RUN/log.csv              one row per evaluation
     RUN/checkpoint.pt        everything needed to resume (agent, buffers, RNGs, counters)
     RUN/snapshots/step_{step:09d}/  partition.json, forward_model.pt, goal_sequences.json as
@@ -89,6 +91,8 @@ class RunDir:
             np.save(buf, visits)
             atomic_write_bytes(self / "visits.npy", buf.getvalue())
         atomic_write_text(self / "goal_sequences.json", json.dumps({"episodes": goal_sequences}))
+        if commander:
+            atomic_write_text(self / "refinements.json", json.dumps({"events": agent.refine_events}, default=int))
         if commander:
             # copied from the files just written: a snapshot is exactly this evaluation's top-level files
             snap = self / SNAPSHOTS / f"step_{step:09d}"

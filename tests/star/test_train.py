@@ -55,7 +55,7 @@ def test_run_directory_holds_what_verify_audits(tmp_path):
     out = tmp_path / "run"
     tr = Trainer(_cfg(steps=1000), out, progress=False).learn()
     for f in ("config.json", "partition.json", "forward_model.pt", "goal_sequences.json", "qtable.npy",
-              "log.csv", "checkpoint.pt"):
+              "log.csv", "checkpoint.pt", "refinements.json"):
         assert (out / f).exists(), f
     part = json.loads((out / "partition.json").read_text())
     d = part["dim"]
