@@ -51,7 +51,9 @@ def test_a_stable_pair_with_a_mixed_outcome_splits_within_a_few_episodes():
 
 def test_errors_are_recorded_per_explored_transition_before_training_on_it():
     agent, rng = _agent(), np.random.default_rng(1)
-    for _ in range(4):  # 64 transitions >= min_pair_steps 50: modelled (and trained) from the 4th
+    first = -(-agent.cfg.forward_model.min_pair_steps // EPISODE_TRANSITIONS)  # modelled (and trained) from then
+    assert first >= 2
+    for _ in range(first):
         _episode(agent, rng)
     key = (int(agent.partition.uids[0]), int(agent.partition.uids[2]))
     assert key not in agent.fm.errors  # the model had not been trained when they were explored
