@@ -45,6 +45,7 @@ def run_summary(log: Path) -> dict:
     last = succ[n - max(1, round(0.2 * n)):]
     last_row = rows[-1] if rows else {}
     return {"run": str(log.parent), "env": cfg["env_id"], "algo": cfg["algo"], "seed": cfg["seed"],
+            "complete": int(float(last_row.get("step", 0))) >= int(cfg["steps"]),
             "steps": int(float(last_row.get("step", 0))), "evaluations": n, "success": succ,
             "late": _mean(late), "middle20": _mean(mid), "last20": _mean(last),
             "collapse": _mean(last) < _mean(mid), "boxes": last_row.get("boxes"),
@@ -72,6 +73,10 @@ def main(argv=None) -> int:
     ap.add_argument("--no-plot", action="store_true")
     a = ap.parse_args(argv)
     runs = [run_summary(log) for r in a.roots for log in sorted(Path(r).glob("*/log.csv"))]
+    for r in runs:
+        if not r["complete"]:
+            print(f"left out (still running or stopped early): {r['run']} at {r['steps']} steps", file=sys.stderr)
+    runs = [r for r in runs if r["complete"]]
     groups = defaultdict(list)
     for r in runs:
         groups[(r["env"], r["algo"])].append(r)
