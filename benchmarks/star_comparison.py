@@ -12,8 +12,8 @@ GARA run and the final evaluation's condition-3 checks are counted (Definition 3
 of the Commander's (start, target) transitions on its evaluation trajectories that hold).
 
 Prints markdown tables; writes benchmarks/results/star_comparison{tag}.json and, through
-`star plot`, one learning-curve figure per env (mean +- std over seeds, one colour per algo) in
-benchmarks/results/star_comparison{tag}/.
+`star plot`, the learning curves of all runs (one column per env, mean +- std over seeds, one
+colour per algo) and each run's Figure 3 view in benchmarks/results/star_comparison{tag}/.
 """
 from __future__ import annotations
 
@@ -135,11 +135,9 @@ def main(argv=None) -> int:
     out.write_text(json.dumps({"roots": a.roots, "runs": runs, "star": verdicts,
                                "star_ahead_on": ahead}, indent=1))
     print(f"\nwrote {out}")
-    if not a.no_plot:
-        for env in envs:
-            dirs = [r["run"] for r in runs if r["env"] == env]
-            subprocess.run([sys.executable, "-m", "star", "plot", *dirs, "--out",
-                            str(out.with_suffix("") / env)], cwd=ROOT, check=False)
+    if not a.no_plot:  # one figure, one column per env (the paper's Figure 2 layout), plus Figure 3 views
+        subprocess.run([sys.executable, "-m", "star", "plot", *[r["run"] for r in runs], "--out",
+                        str(out.with_suffix(""))], cwd=ROOT, check=False)
     return 0
 
 
