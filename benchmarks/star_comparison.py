@@ -54,6 +54,9 @@ def run_summary(log: Path) -> dict:
 
 def audit(run: str, domain: str) -> dict | None:
     js = Path(run) / "audit_history.json"
+    if js.exists() and js.stat().st_mtime >= (Path(run) / "log.csv").stat().st_mtime:  # done since the run ended
+        snaps = json.loads(js.read_text())["snapshots"]
+        return snaps[-1] if snaps else None
     p = subprocess.run([sys.executable, "-m", "verify", "history", run, "--domain", domain, "--force",
                         "--out", str(Path(run) / "audit_history.png"), "--json", str(js)],
                        cwd=ROOT, capture_output=True, text=True)
