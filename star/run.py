@@ -12,7 +12,8 @@
     RUN/refinements.json     {"events": [...]}: every pair the refinement analysed so far (step, start,
                              target, verdict, the parts' verdicts, children, support, why not split)
     RUN/log.csv              one row per evaluation
-    RUN/checkpoint.pt        everything needed to resume (agent, buffers, RNGs, counters)
+    RUN/checkpoint.pt        everything needed to resume (agent, buffers, RNGs, counters), data only:
+                             read with weights_only=True, numpy arrays stored as tensors
     RUN/snapshots/step_{step:09d}/  partition.json, forward_model.pt, goal_sequences.json as
                              they were at that evaluation (same bytes; agents with a partition
                              only): what `verify history` audits
@@ -23,6 +24,8 @@ from __future__ import annotations
 import csv
 import io
 import json
+import pickle
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +38,35 @@ __all__ = ["atomic_write_bytes", "atomic_write_text", "RunDir", "RunDirError"]
 
 class RunDirError(ValueError):
     pass
+
+
+_NDARRAY = "__ndarray__"  # a numpy array in a checkpoint: {"__ndarray__": tensor}
+
+
+def _to_plain(x):
+    """`x` with numpy arrays as {"__ndarray__": tensor}, numpy scalars as Python numbers and
+    deques as lists: what `torch.load(weights_only=True)` reads back."""
+    if isinstance(x, np.ndarray):
+        return {_NDARRAY: torch.from_numpy(np.ascontiguousarray(x))}
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, dict):
+        return {k: _to_plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple, deque)):
+        out = [_to_plain(v) for v in x]
+        return tuple(out) if isinstance(x, tuple) else out
+    return x
+
+
+def _from_plain(x):
+    if isinstance(x, dict):
+        if len(x) == 1 and _NDARRAY in x:
+            return x[_NDARRAY].numpy()
+        return {k: _from_plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        out = [_from_plain(v) for v in x]
+        return tuple(out) if isinstance(x, tuple) else out
+    return x
 
 
 SNAPSHOTS = "snapshots"  # RUN/snapshots/step_{step:09d}/: the audited files at each evaluation
@@ -62,8 +94,10 @@ class RunDir:
             raise RunDirError(f"{p}: unreadable config ({e})") from None
 
     def save_checkpoint(self, state: dict) -> None:
+        """Data only: tensors, numbers, strings, lists, tuples and dicts, numpy arrays stored as
+        tensors (`_to_plain`), so that loading runs no code (`weights_only=True`)."""
         buf = io.BytesIO()
-        torch.save(state, buf)
+        torch.save(_to_plain(state), buf)
         atomic_write_bytes(self / "checkpoint.pt", buf.getvalue())
 
     def load_checkpoint(self) -> dict:
@@ -71,7 +105,11 @@ class RunDir:
         if not p.exists():
             raise RunDirError(f"{self.path}: no checkpoint.pt to resume from")
         try:
-            return torch.load(p, weights_only=False)
+            return _from_plain(torch.load(p, map_location="cpu", weights_only=True))
+        except pickle.UnpicklingError as e:  # code or a class in the pickle: refused, never run
+            first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+            raise RunDirError(f"{p}: not a checkpoint of this version (it holds objects other than data, "
+                              f"which are not loaded: {first[:160]})") from None
         except Exception as e:  # a truncated or foreign file
             raise RunDirError(f"{p}: unreadable checkpoint ({type(e).__name__})") from None
 

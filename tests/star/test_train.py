@@ -157,3 +157,37 @@ def test_tensorboard_log_is_written_and_readable(tmp_path):
     assert set(tags) <= set(csv_header)  # the same quantities as the CSV log
     some = acc.Scalars(tags[0])
     assert some and some[-1].step <= 1000
+
+
+class _Exploit:
+    """Unpickling this writes a marker file: the proof that code from a checkpoint ran."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def test_a_checkpoint_carrying_code_is_refused_and_never_run(tmp_path):
+    """`star train --resume` and `star eval` read checkpoint.pt with weights_only=True: a pickle
+    with code is refused with one line naming the file (exit 3), the code never runs. Before:
+    weights_only=False, the marker was written."""
+    out = tmp_path / "run"
+    Trainer(_cfg(steps=600), out, progress=False, tensorboard=False).learn()
+    marker = tmp_path / "pwned"
+    torch.save({"agent": _Exploit(str(marker))}, out / "checkpoint.pt")
+    for argv in (["train", "--resume", str(out), "--no-progress"], ["eval", str(out)]):
+        assert main(argv) == 3
+        assert not marker.exists()
+
+
+def test_checkpoint_round_trip_keeps_numpy_values(tmp_path):
+    from star.run import RunDir
+    run = RunDir(tmp_path)
+    state = {"a": np.arange(6, dtype=np.int64).reshape(2, 3), "b": [np.zeros(2, bool), (np.float64(1.5), 2)],
+             "rng": np.random.default_rng(3).bit_generator.state, "t": torch.ones(2)}
+    back = run.load_checkpoint() if run.save_checkpoint(state) is None else None
+    assert np.array_equal(back["a"], state["a"]) and back["a"].dtype == np.int64
+    assert back["b"][0].dtype == bool and back["b"][1] == (1.5, 2)
+    assert back["rng"] == state["rng"] and torch.equal(back["t"], state["t"])
