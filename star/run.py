@@ -106,10 +106,9 @@ class RunDir:
             raise RunDirError(f"{self.path}: no checkpoint.pt to resume from")
         try:
             return _from_plain(torch.load(p, map_location="cpu", weights_only=True))
-        except pickle.UnpicklingError as e:  # code or a class in the pickle: refused, never run
-            first = str(e).strip().splitlines()[0] if str(e).strip() else ""
-            raise RunDirError(f"{p}: not a checkpoint of this version (it holds objects other than data, "
-                              f"which are not loaded: {first[:160]})") from None
+        except pickle.UnpicklingError:  # code or a class in the pickle: refused, never run
+            raise RunDirError(f"{p}: holds objects other than plain data (a pickle with code, or a checkpoint "
+                              "from before checkpoints were data only); refused, nothing from it was run") from None
         except Exception as e:  # a truncated or foreign file
             raise RunDirError(f"{p}: unreadable checkpoint ({type(e).__name__})") from None
 
