@@ -70,9 +70,11 @@ class Partition:
         return int(out[0]) if single else out
 
     def distance_to(self, point) -> np.ndarray:
-        """(N,) Euclidean distance from `point` (d,) to each box (0 inside)."""
+        """(N,) Euclidean distance from `point` to each box (0 inside). A point of k < d values
+        (a task goal) is measured over the boxes' first k coordinates."""
         p = np.asarray(point, dtype=np.float64)
-        gap = np.maximum(np.maximum(self.lowers - p, p - self.uppers), 0.0)
+        k = p.shape[-1]
+        gap = np.maximum(np.maximum(self.lowers[:, :k] - p, p - self.uppers[:, :k]), 0.0)
         return np.sqrt((gap * gap).sum(-1))
 
     # ----------------------------------------------------------------------------- refinement

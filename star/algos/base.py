@@ -111,10 +111,9 @@ class HierarchicalAgent:
     def _decide(self, obs, psi, explore: bool) -> None:
         t0 = time.perf_counter()
         self._close_commander(obs)
-        p, gd = self.partition, self.spec.goal_dim
+        p = self.partition
         start, gbox = p.lookup(psi), self._goal_box()
-        gap = np.maximum(np.maximum(p.lowers[:, :gd] - self.task_goal, self.task_goal - p.uppers[:, :gd]), 0)
-        target = self.commander.select(start, gbox, explore, tiebreak=(gap * gap).sum(-1))
+        target = self.commander.select(start, gbox, explore, tiebreak=p.distance_to(self.task_goal))
         lo, hi = self._target_box(target, gbox)
         self.cmd = {"start": start, "gbox": gbox, "target": target, "lo": lo, "hi": hi, "psi": psi.copy(),
                     "best": -np.inf, "n": 0}
@@ -191,10 +190,7 @@ class HierarchicalAgent:
         if self.cfg.commander.reward == "code":
             r = cmd["best"]
         else:  # paper: r_ext of the point of N(s) closest to the task goal
-            gd = self.spec.goal_dim
-            p = self.partition
-            gap = np.maximum(np.maximum(p.lowers[nxt, :gd] - self.task_goal, self.task_goal - p.uppers[nxt, :gd]), 0)
-            r = -float(np.linalg.norm(gap))
+            r = -float(self.partition.distance_to(self.task_goal)[nxt])
         self.commander.update(cmd["start"], cmd["gbox"], cmd["target"], r, nxt, False)
         self.commander.decay_epsilon()
         if cmd["n"] == self.k:

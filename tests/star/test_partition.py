@@ -74,3 +74,9 @@ def test_json_round_trip_has_the_contract_keys():
     q = Partition.from_dict(d)
     assert np.array_equal(q.lowers, p.lowers) and np.array_equal(q.uppers, p.uppers)
     q.check()
+
+
+def test_distance_to_a_goal_of_fewer_coordinates():
+    p = Partition([0, 0, 0], [4, 4, 4], [[0, 0, 0], [2, 0, 0]], [[2, 4, 4], [4, 4, 4]])
+    assert np.allclose(p.distance_to([3.0, 5.0]), [np.hypot(1, 1), 1.0])  # over x, y only
+    assert np.allclose(p.distance_to([3.0, 5.0, 2.0]), [np.hypot(1, 1), 1.0])
