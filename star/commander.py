@@ -98,9 +98,16 @@ class Commander:
             cand = self.candidates(next_start, goal_box, self.cfg.restrict_greedy)
             boot = self.cfg.gamma * self.q[next_start, g, cand].max()
         td = reward + boot - self.q[start, g, target]
-        self.q[start, g, target] += self.cfg.lr * td
         self.updates[start, g, target] += 1
+        self.q[start, g, target] += self._step(self.updates[start, g, target]) * td
         return float(td)
+
+    def _step(self, n: int) -> float:
+        """The step of an entry's n-th update: lr, or with `step_size="visits"` max(lr, 1/n), so
+        that an entry updated a few times holds the mean of its targets rather than a few lr-sized
+        steps from 0 (with lr 0.01 and rewards <= 0, a constant step makes the entries tried least
+        look best: after 10 updates an entry has moved 10% of the way to its value)."""
+        return self.cfg.lr if self.cfg.step_size == "constant" else max(self.cfg.lr, 1.0 / n)
 
     def decay_epsilon(self) -> None:
         c = self.cfg

@@ -72,6 +72,8 @@ class TutorConfig(TD3Config):
 class CommanderConfig:
     k: int = 30
     lr: float = 0.01
+    step_size: str = "constant"       # Q-learning step: "constant": lr (paper) | "visits": max(lr, 1/n) at
+                                      # an entry's n-th update (a sample mean until 1/n falls to lr; ours)
     gamma: float = 0.99
     epsilon_start: float = 0.99
     epsilon_min: float = 0.01
@@ -322,6 +324,7 @@ RULES: dict[type, dict[str, Rule]] = {
         "k": COUNT, "lr": SOFT, "gamma": DISCOUNT, "epsilon_start": PROB, "epsilon_min": PROB,
         "epsilon_decay": SOFT, "epsilon_schedule": OneOf(("multiplicative", "linear")),
         "reward": OneOf(("paper", "code")), "goal_conditioned": FLAG, "transfer": OneOf(("paper", "code")),
+        "step_size": OneOf(("constant", "visits")),
         "restrict_exploration": FLAG, "restrict_greedy": FLAG, "avoid_no_reach": FLAG,
         "self_target": OneOf(("goal_box", "always")), "goal_box_target": OneOf(("goal", "centre")),
         "buffer_size": COUNT,
@@ -568,6 +571,7 @@ SOURCES: dict[str, str] = {
     **{f"{lvl}.critic_loss": "TD3 paper (code: huber)" for lvl in ("controller", "tutor")},
     **{f"{lvl}.critic_weight_decay": "TD3 paper (code: 1e-4)" for lvl in ("controller", "tutor")},
     "run.l": T1, "commander.k": "paper App. C.1", "commander.lr": "paper App. C.1",
+    "commander.step_size": "paper App. C.1 (constant lr; \"visits\" is ours)",
     "commander.gamma": "reference code", "commander.epsilon_start": "paper App. C.1",
     "commander.epsilon_min": "paper App. C.1", "commander.epsilon_decay": "reference code",
     "commander.epsilon_schedule": "reference code (paper: linear)",

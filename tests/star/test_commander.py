@@ -122,3 +122,19 @@ def test_q_update_moves_toward_target():
     c = Commander(2, CommanderConfig(lr=0.5, goal_conditioned=False))
     c.update(0, 0, 1, reward=-2.0, next_start=1, done=True)
     assert np.isclose(c.q[0, 0, 1], -1.0)
+
+
+def test_visits_step_size_holds_the_mean_of_an_entrys_targets():
+    # Constant lr 0.01: three updates toward -2 leave the entry at -0.06, above an untried 0's
+    # neighbour that was tried once less; with step_size="visits" it is their mean, -2.
+    rewards = [-1.0, -2.0, -3.0]
+    c = Commander(2, CommanderConfig(lr=0.01, goal_conditioned=False, step_size="visits"))
+    for r in rewards:
+        c.update(0, 0, 1, reward=r, next_start=1, done=True)
+    assert np.isclose(c.q[0, 0, 1], np.mean(rewards))
+    const = Commander(2, CommanderConfig(lr=0.01, goal_conditioned=False))
+    for r in rewards:
+        const.update(0, 0, 1, reward=r, next_start=1, done=True)
+    assert -0.1 < const.q[0, 0, 1] < 0
+    # Past 1/n = lr the step stays at lr.
+    assert c._step(1000) == 0.01 and c._step(4) == 0.25
