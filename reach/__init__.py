@@ -6,13 +6,15 @@
     res = reach.check(net, input_box, target_box)        # .verdict: holds / violated / unknown
     ex = reach.exact_bounds(net, box)                    # MILP reference, with witness inputs
 
-Domains by name in `reach.DOMAINS`; every bound is sound for the network as torch evaluates it
-in float32 and float64 unless `sound=False` (see docs/reach.md). `reach` imports nothing from
-the other packages of this project.
+Domains by name in `reach.DOMAINS`, with those that installed packages declare under the
+entry-point group `reach.domains` (read on first use; see docs/reach.md). Every bound is sound
+for the network as torch evaluates it in float32 and float64 unless `sound=False` (see
+docs/reach.md). `reach` imports nothing from the other packages of this project.
 """
 
 from .box import Box
-from .domains import DOMAINS, LP, DeepPoly, DeepPolyLP, Domain, Interval, Result, Zonotope, bounds, get_domain, register_domain
+from .domains import (DOMAINS, LP, DeepPoly, DeepPolyLP, Domain, DomainRegistry, Interval, LPSolveError, Result, Zonotope,
+                      bounds, get_domain, register_domain)
 from .network import Affine, Network, NetworkFormatError
 from .bab import CheckResult, RatioResult, check, split_by_ratio
 from .exact import ExactBox, exact_bounds
@@ -20,7 +22,7 @@ from .property import LinearProperty
 
 __all__ = [
     "Box", "Network", "Affine", "NetworkFormatError",
-    "DOMAINS", "Domain", "Result", "bounds", "get_domain", "register_domain",
-    "Interval", "Zonotope", "DeepPoly", "LP", "DeepPolyLP",
+    "DOMAINS", "DomainRegistry", "Domain", "Result", "bounds", "get_domain", "register_domain",
+    "Interval", "Zonotope", "DeepPoly", "LP", "DeepPolyLP", "LPSolveError",
     "LinearProperty", "check", "CheckResult", "split_by_ratio", "RatioResult", "exact_bounds", "ExactBox",
 ]

@@ -195,8 +195,10 @@ class RunConfig:
 
 @dataclass(frozen=True)
 class OneOf:
-    """A name from `names`: a tuple, or a function that reads a registry when the check runs."""
+    """A name from `names`: a tuple, or a function that reads a registry when the check runs.
+    `why(value)`, if given, says in words why a value is not allowed (a registry's own reason)."""
     names: tuple[str, ...] | Callable[[], Iterable[str]]
+    why: Callable[[Any], str] | None = None
 
     def choices(self) -> tuple[str, ...]:
         return tuple(self.names()) if callable(self.names) else self.names
@@ -283,6 +285,11 @@ def _domains() -> list[str]:
     return sorted(reach.DOMAINS)
 
 
+def _why_not_a_domain(value: Any) -> str:
+    import reach
+    return reach.DOMAINS.unknown(value) if isinstance(value, str) else f"{value!r} is not a domain name"
+
+
 def _algos() -> list[str]:
     from .algos import ALGOS  # here, not at the top: star.algos imports this module
     return list(ALGOS)
@@ -332,7 +339,7 @@ RULES: dict[type, dict[str, Rule]] = {
         "stability_sigma": POSITIVE, "stability": OneOf(("paper", "code")),
     },
     RefineConfig: {
-        "domain": OneOf(_domains), "tau1": SOFT, "tau2": DISCOUNT, "min_volume_ratio": SOFT,
+        "domain": OneOf(_domains, _why_not_a_domain), "tau1": SOFT, "tau2": DISCOUNT, "min_volume_ratio": SOFT,
         "max_depth": COUNT0, "split": OneOf(SPLITS), "ratio_denominator": OneOf(RATIO_DENOMINATORS),
         "max_boxes": COUNT, "split_mode": OneOf(("two", "leaves")), "min_support": COUNT0, "reanalyse": FLAG,
     },
@@ -363,6 +370,8 @@ CROSS_RULES: list[tuple[tuple[str, ...], Callable[..., bool], str]] = [
 
 
 def _not_allowed(key: str, value: Any, rule: Rule) -> ConfigError:
+    if isinstance(rule, OneOf) and rule.why is not None:
+        return ConfigError(f"config key {key!r}: {rule.why(value)}")
     return ConfigError(f"config key {key!r}: {value!r} is not allowed; expected {rule.allowed()}")
 
 

@@ -55,7 +55,7 @@ class _Parser(argparse.ArgumentParser):
 
 def _domain(name: str) -> str:
     if name not in reach.DOMAINS:
-        raise argparse.ArgumentTypeError(f"unknown domain {name!r}; available: {', '.join(sorted(reach.DOMAINS))}")
+        raise argparse.ArgumentTypeError(reach.DOMAINS.unknown(name))
     return name
 
 

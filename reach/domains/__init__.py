@@ -1,6 +1,7 @@
-"""Abstract domains for ReLU networks, each one file, all registered by name in `DOMAINS`."""
+"""Abstract domains for ReLU networks, each one file, all registered by name in `DOMAINS`, with
+the plug-ins installed packages declare under the entry-point group `reach.domains`."""
 
-from .base import DOMAINS, Domain, Result, bounds, get_domain, register_domain
+from .base import DOMAINS, ENTRY_POINT_GROUP, Domain, DomainRegistry, Result, bounds, get_domain, register_domain
 from .deeppoly import DeepPoly, LinearBounds
 from .interval import Interval
 from .lp import LP, DeepPolyLP, LPSolveError
@@ -13,6 +14,6 @@ register_domain("lp", LP)
 register_domain("deeppoly+lp", DeepPolyLP)
 
 __all__ = [
-    "DOMAINS", "Domain", "Result", "bounds", "get_domain", "register_domain",
+    "DOMAINS", "DomainRegistry", "ENTRY_POINT_GROUP", "Domain", "Result", "bounds", "get_domain", "register_domain",
     "Interval", "Zonotope", "ZonotopeState", "DeepPoly", "LinearBounds", "LP", "DeepPolyLP", "LPSolveError",
 ]

@@ -4,6 +4,8 @@ error terms and the registry of domains by name."""
 from __future__ import annotations
 
 import inspect
+import warnings
+from collections.abc import Iterator, MutableMapping
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -13,7 +15,7 @@ from ..box import Box
 from ..network import LayerParams, Network
 from ..rounding import ErrorModel
 
-__all__ = ["Result", "Domain", "DOMAINS", "register_domain", "get_domain", "bounds", "LayerBounds"]
+__all__ = ["Result", "Domain", "DOMAINS", "DomainRegistry", "ENTRY_POINT_GROUP", "register_domain", "get_domain", "bounds", "LayerBounds"]
 
 LayerBounds = tuple[torch.Tensor, torch.Tensor]  # (lower, upper), each (B, n)
 
@@ -103,20 +105,26 @@ def interval_relu(lo: torch.Tensor, hi: torch.Tensor) -> LayerBounds:
 
 
 # ---------------------------------------------------------------------------- registry
-DOMAINS: dict[str, Callable[..., Domain]] = {}
-
-
 class FunctionDomain(Domain):
-    """Wraps a user's bound function `fn(network, box, sound=..., dtype=...) -> Box` as a domain."""
+    """Wraps a user's bound function `fn(network, box, **kw) -> Box` as a domain. The function
+    gets `sound=` and `dtype=` only if its signature accepts them (a `fn(network, box)` that
+    ignores both is fine: its bounds are as sound as it makes them)."""
 
     def __init__(self, fn: Callable, name: str, sound: bool = True, dtype: torch.dtype = torch.float64, **options):
         self.name = name
         super().__init__(sound, dtype)
         self.fn = fn
         self.options = options
+        try:
+            params = inspect.signature(fn).parameters.values()
+        except (TypeError, ValueError):  # a builtin without a signature: give it everything
+            params = None
+        takes = lambda k: params is None or any(  # noqa: E731
+            p.kind is p.VAR_KEYWORD or (p.name == k and p.kind is not p.POSITIONAL_ONLY) for p in params)
+        self.kw = {k: v for k, v in (("sound", sound), ("dtype", dtype)) if takes(k)}
 
     def run(self, network: Network, box: Box) -> Result:
-        out = self.fn(network, box, sound=self.sound, dtype=self.dtype, **self.options)
+        out = self.fn(network, box, **self.kw, **self.options)
         if not isinstance(out, Box):
             raise TypeError(f"domain {self.name!r}: its bound function returned {type(out).__name__}, not a reach.Box")
         if out.batch_shape != box.batch_shape or out.dim != network.output_dim:
@@ -128,30 +136,113 @@ class FunctionDomain(Domain):
         return Result(out, [flat], Box(box.lower.reshape(-1, box.dim), box.upper.reshape(-1, box.dim)))
 
 
+def _factory(name: str, domain) -> Callable[..., Domain]:
+    """What the registry stores for `domain`: a `Domain` subclass as it is, a function wrapped."""
+    if inspect.isclass(domain) and issubclass(domain, Domain):
+        return domain
+    if callable(domain):
+        return lambda sound=True, dtype=torch.float64, **opts: FunctionDomain(domain, name, sound, dtype, **opts)
+    raise TypeError(f"domain {name!r} must be a Domain subclass or a bound function, got {type(domain).__name__}")
+
+
+ENTRY_POINT_GROUP = "reach.domains"
+
+
+class DomainRegistry(MutableMapping):
+    """Domain name -> factory `(sound=, dtype=, **options) -> Domain`.
+
+    Holds the domains given to `register_domain` and the plug-ins that installed packages
+    declare under the entry-point group `reach.domains` (name = domain name, value =
+    `module:attr`, a `Domain` subclass or a bound function). The entry points are read on the
+    first lookup, listing or membership test, not at `import reach`. A plug-in that fails to load
+    is not listed; it is kept in `failed` (name -> why), warned about once, and using its name
+    raises an error that says why. A plug-in whose name is already registered is ignored, with a
+    warning: the domains that ship with `reach`, and the user's own registrations, win."""
+
+    def __init__(self):
+        self._domains: dict[str, Callable[..., Domain]] = {}
+        self.failed: dict[str, str] = {}
+        self._plugins_read = False
+
+    def _read_plugins(self) -> None:
+        if self._plugins_read:
+            return
+        self._plugins_read = True  # first: a plug-in module that looks up a domain must not recurse
+        from importlib.metadata import entry_points
+        for ep in entry_points(group=ENTRY_POINT_GROUP):
+            dist = getattr(ep, "dist", None)
+            where = f"{ep.value!r}" + (f" of package {dist.name!r}" if dist is not None else "")
+            if ep.name in self._domains:
+                warnings.warn(f"reach: plug-in domain {ep.name!r} ({where}) ignored: that name is already "
+                              "registered", RuntimeWarning, stacklevel=3)
+                continue
+            try:
+                self._domains[ep.name] = _factory(ep.name, ep.load())
+            except Exception as e:  # any failure of a user's package: reported, never fatal to reach
+                self.failed[ep.name] = f"{where} failed to load: {type(e).__name__}: {e}"
+                warnings.warn(f"reach: plug-in domain {ep.name!r} {self.failed[ep.name]}", RuntimeWarning, stacklevel=3)
+
+    def unknown(self, name: str) -> str:
+        """Why `name` is not a domain, in words: a plug-in's load error, or the names there are."""
+        self._read_plugins()
+        if name in self.failed:
+            return f"domain {name!r} is a plug-in (entry point group {ENTRY_POINT_GROUP!r}) that {self.failed[name]}"
+        broken = f"; plug-ins that failed to load: {', '.join(sorted(self.failed))}" if self.failed else ""
+        return f"unknown domain {name!r}; available: {', '.join(sorted(self))}{broken}"
+
+    def __getitem__(self, name: str) -> Callable[..., Domain]:
+        self._read_plugins()
+        return self._domains[name]
+
+    def __setitem__(self, name: str, factory: Callable[..., Domain]) -> None:
+        self._domains[name] = factory
+
+    def __delitem__(self, name: str) -> None:
+        del self._domains[name]
+
+    def __iter__(self) -> Iterator[str]:
+        self._read_plugins()
+        return iter(list(self._domains))
+
+    def __len__(self) -> int:
+        self._read_plugins()
+        return len(self._domains)
+
+    def __contains__(self, name) -> bool:
+        self._read_plugins()
+        return name in self._domains
+
+    def __repr__(self) -> str:
+        return f"DomainRegistry({sorted(self)})"
+
+
+DOMAINS = DomainRegistry()
+
+
 def register_domain(name: str, domain, *, overwrite: bool = False) -> None:
     """Make `domain` available under `name` everywhere a domain name is accepted.
 
-    `domain` is a `Domain` subclass, or a function `fn(network, box, *, sound, dtype, **options)
-    -> Box` (the output bounds of a batch of boxes)."""
+    `domain` is a `Domain` subclass, or a function `fn(network, box) -> Box` (the output bounds
+    of a batch of boxes), which also gets `sound=`, `dtype=` and the caller's options if its
+    signature takes them. An installed package can do the same without any call: see
+    `DomainRegistry` (entry-point group `reach.domains`)."""
     if not isinstance(name, str) or not name:
         raise ValueError(f"register_domain: the name must be a non-empty string, got {name!r}")
-    if name in DOMAINS and not overwrite:
+    # the registry's own dict: registering must not read the plug-ins (reach registers its own
+    # domains at import, and plug-ins are read on first use, after them)
+    if name in DOMAINS._domains and not overwrite:
         raise ValueError(f"register_domain: {name!r} is already registered; pass overwrite=True to replace it")
-    if inspect.isclass(domain) and issubclass(domain, Domain):
-        DOMAINS[name] = domain
-    elif callable(domain):
-        DOMAINS[name] = lambda sound=True, dtype=torch.float64, **opts: FunctionDomain(domain, name, sound, dtype, **opts)
-    else:
-        raise TypeError(f"register_domain: {name!r} must be a Domain subclass or a bound function, got {type(domain).__name__}")
+    try:
+        DOMAINS[name] = _factory(name, domain)
+    except TypeError as e:
+        raise TypeError(f"register_domain: {e}") from None
 
 
 def get_domain(name: str, sound: bool = True, dtype: torch.dtype = torch.float64, **options) -> Domain:
     """The domain object registered as `name`."""
-    try:
-        factory = DOMAINS[name]
-    except KeyError:
-        raise ValueError(f"unknown domain {name!r}; available: {', '.join(sorted(DOMAINS))}") from None
-    return factory(sound=sound, dtype=dtype, **options)
+    if name not in DOMAINS:
+        raise ValueError(DOMAINS.unknown(name))
+    return DOMAINS[name](sound=sound, dtype=dtype, **options)
 
 
 def bounds(
