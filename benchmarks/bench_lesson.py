@@ -6,7 +6,8 @@ the point twins.
     # learning curves: the runs come from the shared script, with the same seeds and budget ...
     python3 benchmarks/star_learning.py --envs PointMaze-v0,PointMazeCam-v0 --algos lesson \
         --seeds 0,1,2 --steps 30000 --workers 2 --out runs/learning
-    # ... and this summarises every run directory there (any algorithm) into one JSON:
+    # ... and this summarises every run directory there (any algorithm) into one JSON, named
+    # after the folder (runs/learning -> lesson_learning.json):
     python3 benchmarks/bench_lesson.py learning --runs runs/learning
     # what phi became (position or clock) in saved runs:
     python3 benchmarks/bench_lesson.py phi runs/learning/PointMaze-v0-lesson-s*
@@ -99,7 +100,7 @@ def cmd_learning(a) -> None:
             "wall_s_per_seed": {str(s): rows[-1]["wall_s"] for s, rows in seeds.items()}})
         print(json.dumps({k: summary[-1][k] for k in ("env", "algo", "seeds", "steps", "success_mean",
                                                         "eval_distance_mean")}))
-    out = Path(a.out) / "lesson_learning.json"
+    out = Path(a.out) / f"lesson_{root.resolve().name}.json"  # runs/learning -> lesson_learning.json
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"command": " ".join(sys.argv), "machine": machine(), "runs": str(root),
                                "curves": summary}, indent=1))
@@ -158,7 +159,8 @@ def main():
     t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     t.add_argument("--out", default=str(HERE / "results"))
     lr = sub.add_parser("learning")
-    lr.add_argument("--runs", default="runs/learning")
+    lr.add_argument("--runs", default="runs/learning",
+                    help="folder of run directories; the JSON is named after it: runs/X -> lesson_X.json")
     lr.add_argument("--out", default=str(HERE / "results"))
     ph = sub.add_parser("phi", help="what phi learned in saved runs (position vs time feature)")
     ph.add_argument("runs", nargs="+")
