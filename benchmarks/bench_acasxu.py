@@ -1,15 +1,16 @@
 """ACAS Xu through `verify vnnlib`, the way VNN-COMP runs it: one process per instance, with
 the instance's timeout, the answer read from the result file.
 
-    python3 benchmarks/bench_acasxu.py                 # the quick subset (default)
+    python3 benchmarks/bench_acasxu.py                 # the quick subset -> benchmarks/results/acasxu.json
     python3 benchmarks/bench_acasxu.py --full          # all 186 instances of acasxu_instances.csv
     python3 benchmarks/bench_acasxu.py --max-timeout 30 --out results.json
 
 Every answer is checked independently of the verifier: a `sat` counterexample is re-run with
 onnxruntime on the original ONNX file (inside the input box, output in the unsafe region); an
 `unsat` answer is attacked with random inputs through onnxruntime. A contradicted answer is a
-wrong answer and is counted as such. Data: $ACASXU_DIR, else ../shared/data/acasxu above the
-repository.
+wrong answer and is counted as such. Data: the VNN-COMP 2022 ACAS Xu benchmark (the 45
+`ACASXU_run2a_*_batch_2000.onnx` networks, `prop_*.vnnlib` and `acasxu_instances.csv`) in the
+folder $ACASXU_DIR names, else in `shared/data/acasxu` under a folder above the repository.
 """
 
 from __future__ import annotations
@@ -106,7 +107,8 @@ def main() -> int:
     ap.add_argument("--max-timeout", type=float, default=None, help="cap every instance's timeout (seconds)")
     ap.add_argument("--domain", default="deeppoly")
     ap.add_argument("--attack", type=int, default=500, help="random onnxruntime inputs per unsat answer")
-    ap.add_argument("--out", help="write per-instance results (JSON)")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "acasxu.json"),
+                    help="per-instance results (JSON; default benchmarks/results/acasxu.json)")
     ap.add_argument("--threads", type=int, default=None,
                     help="OMP_NUM_THREADS for each verify process (default: torch's own choice)")
     ap.add_argument("--only", help="comma-separated net_prop pairs, e.g. 1_1:1,2_1:2")
@@ -159,6 +161,7 @@ def main() -> int:
     print(f"\n{len(solved)}/{len(results)} decided ({', '.join(f'{k} {v}' for k, v in sorted(by.items()))}); "
           f"{len(wrong)} wrong; total {total:.1f} s, in solved instances {sum(r['seconds'] for r in solved):.1f} s")
     if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps({"domain": args.domain, "results": results, "total_s": total}, indent=2))
     return 1 if wrong else 0
 
