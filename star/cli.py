@@ -40,7 +40,7 @@ def _parser() -> argparse.ArgumentParser:
     pl.add_argument("--out", default=None, help="output folder (default: the first run)")
     d = sub.add_parser("demo", help=f"a short STAR run on PointMaze-v0 ({DEMO_STEPS} steps), then its plots")
     d.add_argument("--out", default="runs/demo")
-    d.add_argument("--steps", default=str(DEMO_STEPS))
+    d.add_argument("--steps", default=str(DEMO_STEPS), help=f"env steps of the run (default {DEMO_STEPS})")
     return p
 
 
