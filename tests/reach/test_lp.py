@@ -172,3 +172,8 @@ def test_lp_domains_are_sound_on_tiny_networks_with_wide_boxes(case):
     for name in ("lp", "deeppoly+lp"):
         r = check_sound(net, box, name, points=pts)
         assert r.ok, f"{r}; input {r.input.tolist()} bounds {r.bounds}"
+
+
+def test_strict_lp_failures_raise_the_error_reach_exports():
+    """docs/reach.md documents `reach.LPSolveError`: it is the one `strict=True` raises."""
+    assert reach.LPSolveError is lp_module.LPSolveError and "LPSolveError" in reach.__all__
