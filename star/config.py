@@ -4,9 +4,10 @@
     cfg = cfg.override({"commander.lr": 0.02})     # dotted keys, as on the CLI (--set)
     cfg = Config.from_file("my.toml", env_id=...)  # JSON or TOML, nested or dotted keys
 
-`SOURCES` says where each default comes from: "paper Table N" is the appendix table of
-star-iclr2024.tex, "paper App. X" its text, "reference code" the authors' code (see
-shared/reference/STAR-REFERENCE.md), "ours" a value the paper does not give. Where paper and
+`SOURCES` says where each default comes from: "paper Table N" is an appendix table of the
+paper (Zadem, Mover and Nguyen, "Reconciling Spatial and Temporal Abstractions for Goal
+Representation", ICLR 2024), "paper App. X" its text, "reference code" the authors' public code,
+"LESSON code" that of Li et al. (ICLR 2021), "ours" a value the paper does not give. Where paper and
 code disagree the paper's value is the default and the code's is one setting away; the choices
 are listed in docs/star.md.
 
@@ -596,14 +597,14 @@ SOURCES: dict[str, str] = {
     "refine.ratio_denominator": "reference code (paper App. D writes V(G_j))",
     **{f"hrac.{k}": "reference code (HRAC)" for k in ("hidden", "embedding_dim", "lr", "margin_pos",
                                                      "margin_neg", "goal_loss_coeff", "adjacency_steps")},
-    **{f"{lvl}.{k}": "LESSON code (STAR-REFERENCE.md)" for lvl in ("lesson_low", "lesson_high")
+    **{f"{lvl}.{k}": "LESSON code (Li et al., ICLR 2021)" for lvl in ("lesson_low", "lesson_high")
        for k in ("hidden", "actor_lr", "critic_lr", "alpha", "tau", "gamma", "batch_size")},
     **{f"{lvl}.learn_alpha": "LESSON code (fixed alpha 0.2)" for lvl in ("lesson_low", "lesson_high")},
-    **{f"lesson.{k}": "LESSON code (STAR-REFERENCE.md)" for k in (
+    **{f"lesson.{k}": "LESSON code (Li et al., ICLR 2021)" for k in (
         "c", "latent_dim", "subgoal_bound", "low_reward_scale", "phi_hidden", "phi_lr", "phi_batch_size",
         "phi_margin")},
     "lesson_high.reward_scale": "ours (as tutor.reward_scale, paper Table 1's 0.1 for HIRO's high level)",
-    "lesson.phi_warmup": "ours (LESSON code: 'after a warm-up', length not in STAR-REFERENCE.md)",
+    "lesson.phi_warmup": "ours (LESSON code: 'after a warm-up', length not given)",
     "lesson.phi_input": "LESSON code (full observation)",
     "tutor.correction": "paper App. B (HIRO)", "tutor.correction_samples": "reference code (HIRO)",
     "run.steps": "paper Fig. 2 (5M)", "run.eval_every": "reference code",

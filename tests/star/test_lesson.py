@@ -200,7 +200,7 @@ def test_cli_trains_evaluates_and_plots_lesson(tmp_path, capsys):
     assert not (out / "partition.json").exists()  # no partition for LESSON
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["config"]["run"]["algo"] == "lesson"
-    assert cfg["sources"]["lesson.c"] == "LESSON code (STAR-REFERENCE.md)"
+    assert cfg["sources"]["lesson.c"] == "LESSON code (Li et al., ICLR 2021)"
     capsys.readouterr()
     assert main(["eval", str(out), "--episodes", "1"]) == 0
     assert json.loads(capsys.readouterr().out)["algo"] == "lesson"
