@@ -11,6 +11,7 @@
 """
 from __future__ import annotations
 
+import fnmatch
 import os
 import re
 import shlex
@@ -166,6 +167,42 @@ def test_a_stale_documented_flag_is_caught():
         check_command(["star", "eval", "runs/x", "--episodez", "3"])
     with pytest.raises(pytest.fail.Exception, match="verify refuses"):
         check_command(["verify", "pair", "runs/x", "--form", "0", "--to", "1"])
+
+
+def runs_read_before_written(argvs: list[list[str]]) -> list[str]:
+    """Run directories that a documented `star eval | plot`, `star train --resume` or `verify
+    audit | history | pair` reads and that no earlier `--out` of the same page creates (a glob
+    counts as created if an earlier `--out` matches it). Upper-case names (RUN, DIR) are
+    placeholders."""
+    made, missing = [], []
+    for argv in argvs:
+        if argv[:3] == ["python3", "-m", "star"] or argv[:3] == ["python3", "-m", "verify"]:
+            argv = argv[2:]
+        reads = []
+        if argv[:2] in (["star", "eval"], ["star", "plot"]):
+            reads = [a for a in argv[2:] if not a.startswith("-")][: None if argv[1] == "plot" else 1]
+        elif argv[:2] == ["star", "train"] and "--resume" in argv:
+            reads = [argv[argv.index("--resume") + 1]]
+        elif argv[:1] == ["verify"] and argv[1:2] in (["audit"], ["history"], ["pair"]):
+            reads = argv[2:3]
+        for run in reads:
+            if not run.isupper() and not any(fnmatch.fnmatch(m, run) or m == run for m in made):
+                missing.append(run)
+        if argv[:1] == ["star"] and "--out" in argv:
+            made.append(argv[argv.index("--out") + 1])
+    return missing
+
+
+@pytest.mark.parametrize("doc", DOCS, ids=lambda d: str(d.relative_to(REPO)))
+def test_every_run_a_page_reads_is_made_by_a_command_before_it(doc):
+    argvs = [argv for _, body in blocks(doc.read_text(), "sh") for argv in commands(body)]
+    assert runs_read_before_written(argvs) == []
+
+
+def test_a_run_no_command_makes_is_caught():
+    argvs = commands("star train --algo lesson --out runs/lesson-s0\nstar plot runs/lesson-s0 runs/hiro-s0\n"
+                     "for s in 0 1; do star train --out runs/p/x-s$s; done\nstar plot runs/p/x-*\n")
+    assert runs_read_before_written(argvs) == ["runs/hiro-s0"]
 
 
 def test_the_cheap_commands_of_the_readme_run():
