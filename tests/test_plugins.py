@@ -48,6 +48,7 @@ ENTRY_POINTS = """\
 plugin-fn = reach_plugin_demo:interval_twice
 plugin-class = reach_plugin_demo:PlainInterval
 plugin-broken = reach_plugin_broken:anything
+interval = reach_plugin_demo:interval_twice
 """
 
 
@@ -88,15 +89,17 @@ def test_plugins_are_read_on_first_use_not_at_import(plugin_env):
         box = reach.Box(torch.zeros(3, 2), torch.ones(3, 2))
         net = reach.Network.from_layers([(torch.eye(2), torch.zeros(2))])
         print(reach.bounds(net, box, "plugin-fn").upper.tolist())
-        print(type(reach.get_domain("plugin-class")).__name__)
+        print(type(reach.get_domain("plugin-class")).__name__, type(reach.get_domain("interval")).__name__)
         """)
     assert r.returncode == 0, r.stderr
-    names, warned, upper, cls = r.stdout.splitlines()
+    names, warned, upper, classes = r.stdout.splitlines()
     assert "plugin-fn" in names and "plugin-class" in names and "interval" in names
     assert "plugin-broken" not in names  # not listed as usable ...
     assert "plugin-broken" in warned and "libfrobnicate" in warned  # ... but reported, by name and error
     assert json.loads(upper) == [[pytest.approx(2.0, abs=1e-5)] * 2] * 3  # [0, 1] widened by its width each side
-    assert cls == "PlainInterval"
+    # a plug-in may not take a name that is already registered: the built-in interval stays
+    assert classes.split() == ["PlainInterval", "Interval"]
+    assert "plug-in domain 'interval'" in warned and "ignored: that name is already registered" in warned
     assert mark.read_text().split() == ["plugin-fn"]
 
 
