@@ -1,12 +1,16 @@
 """`star train | eval | plot | demo`: see `star --help` and docs/star.md.
 
-Bad input is one line on stderr: exit 2 for bad arguments or values, 3 for bad or missing files.
+Bad input is one line on stderr: exit 2 for bad arguments or values, 3 for bad or missing files
+or a run directory in a state that forbids the command (another writer holds it, `--out` is
+not empty and not a run to start, a checkpoint that is not this run's); 130 when interrupted
+(Ctrl-C or SIGTERM: the lock is released, the last checkpoint kept).
 """
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+import threading
 from pathlib import Path
 
 DEMO_STEPS = 30_000
@@ -22,8 +26,8 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="star", description="STAR (ICLR 2024) and its baselines on the envs package.")
     sub = p.add_subparsers(dest="cmd", required=True)
     t = sub.add_parser("train", help="train an agent; writes a run directory")
-    t.add_argument("--env", default="AntMaze-v0")
-    t.add_argument("--algo", default="star", choices=["star", "gara", "hiro", "hrac", "lesson"])
+    t.add_argument("--env", default=None, help="default AntMaze-v0")
+    t.add_argument("--algo", default=None, choices=["star", "gara", "hiro", "hrac", "lesson"], help="default star")
     t.add_argument("--domain", default=None, help="reach domain of the refinement (interval, zonotope, deeppoly, ...)")
     t.add_argument("--steps", default=None, help="env steps (5e6 is fine)")
     t.add_argument("--seed", type=int, default=None)
@@ -60,6 +64,7 @@ def _steps(s) -> int:
 def _build_config(a):
     import envs
     from .config import Config, ConfigError, ConfigFileError
+    a.env, a.algo = a.env or "AntMaze-v0", a.algo or "star"
     if a.env not in envs.ENV_IDS:
         raise _Fail(f"--env: unknown environment {a.env!r}; choose one of {', '.join(envs.ENV_IDS)}", 2)
     try:
@@ -68,12 +73,7 @@ def _build_config(a):
         raise _Fail(str(e), 3) from None
     except ConfigError as e:  # a bad key or value in it
         raise _Fail(f"{a.config}: {e}" if a.config else str(e), 2) from None
-    over = {}
-    for kv in a.set:
-        if "=" not in kv:
-            raise _Fail(f"--set: {kv!r} is not KEY=VALUE", 2)
-        k, v = kv.split("=", 1)
-        over[k.strip()] = v.strip()
+    over = _sets(a.set)
     if a.domain is not None:
         over["refine.domain"] = _flag("--domain", "refine.domain", a.domain)
     if a.steps is not None:
@@ -86,26 +86,115 @@ def _build_config(a):
         raise _Fail(str(e), 2) from None
 
 
-def cmd_train(a) -> int:
+def _sets(pairs: list[str]) -> dict[str, str]:
+    over = {}
+    for kv in pairs:
+        if "=" not in kv:
+            raise _Fail(f"--set: {kv!r} is not KEY=VALUE", 2)
+        k, v = kv.split("=", 1)
+        over[k.strip()] = v.strip()
+    return over
+
+
+def _check_out(run) -> None:
+    """Refuse an --out that is not empty or new: never write into someone's files, and never
+    start a second run over one of ours (RunDir.kind says what is there)."""
+    kind, out = run.kind(), run.path
+    if kind == "file":
+        raise _Fail(f"--out: {out} is a file, not a directory; give a new or empty directory", 3)
+    if kind == "foreign":
+        raise _Fail(f"--out: {out} is not empty and is not a star run (no config.json written by star); "
+                    "give a new or empty directory", 3)
+    if kind == "run":
+        from .run import RunDirError
+        step = run.last_logged_step()
+        try:
+            budget = run.read_config().run.steps
+        except RunDirError:
+            budget = None
+        if not (run / "checkpoint.pt").exists():
+            raise _Fail(f"--out: {out} holds a star run that stopped before its first checkpoint (nothing to "
+                        "resume); remove it yourself or give another --out", 3)
+        if step is not None and budget is not None and step >= budget:
+            raise _Fail(f"--out: {out} holds a finished run ({step} steps); continue it with --resume {out} "
+                        "--steps N, or give another --out", 3)
+        raise _Fail(f"--out: {out} holds an unfinished run (step {step if step is not None else '?'} of "
+                    f"{budget if budget is not None else '?'}); continue it with --resume {out}", 3)
+
+
+def _resume(a, run):
+    """Trainer.resume with what the flags may change; flags that would make it another run
+    (--env, --algo, --seed, --domain, --config) are refused unless they repeat the run's value."""
+    from .config import ConfigError
     from .run import RunDirError
     from .train import Trainer
+    try:
+        cfg = run.read_config()
+    except RunDirError as e:
+        raise _Fail(str(e), 3) from None
+    own = {"--env": (a.env, cfg.run.env_id), "--algo": (a.algo, cfg.run.algo), "--seed": (a.seed, cfg.run.seed),
+           "--domain": (a.domain, cfg.refine.domain)}
+    for flag, (given, kept) in own.items():
+        if given is not None and given != kept:
+            raise _Fail(f"--resume: {flag} {given} differs from the run's {kept!r}: a resumed run keeps its env, "
+                        "algo, seed and domain (start a new run with --out for another)", 2)
+    if a.config:
+        raise _Fail(f"--resume: --config {a.config} is not applied to a resumed run (its config.json is); "
+                    "start a new run with --out for another config", 2)
+    try:
+        return Trainer.resume(run, progress=not a.no_progress, steps=_steps(a.steps) if a.steps is not None else None,
+                              overrides=_sets(a.set))
+    except ConfigError as e:
+        raise _Fail(f"--set: {e}" if a.set else str(e), 2) from None
+
+
+def _train(a, run) -> int:
+    """Train (or resume) into `run`, which the caller holds locked."""
+    from .train import RunFinished, Trainer
     if a.resume:
         try:
-            tr = Trainer.resume(a.resume, progress=not a.no_progress,
-                                steps=_steps(a.steps) if a.steps is not None else None)
-        except RunDirError as e:
-            raise _Fail(str(e), 3) from None
+            tr = _resume(a, run)
+        except RunFinished as e:
+            if a.steps is not None and e.steps < e.step:
+                raise _Fail(str(e), 2) from None
+            print(f"star train: {e}", file=sys.stderr)  # a finished run, resumed again: nothing to do
+            return 0
     else:
-        cfg = _build_config(a)
-        out = a.out or f"runs/{cfg.run.env_id}-{cfg.run.algo}-s{cfg.run.seed}"
-        if (Path(out) / "checkpoint.pt").exists():
-            raise _Fail(f"--out: {out} already holds a run; use --resume {out} or another --out", 2)
-        tr = Trainer(cfg, out, progress=not a.no_progress)
+        _check_out(run)
+        tr = Trainer(_build_config(a), run, progress=not a.no_progress)
     tr.learn()
     last = tr.rows[-1] if tr.rows else {}
     print(f"{tr.run.path}: {tr.step} steps, last eval success {last.get('success', float('nan')):.2f}, "
           f"{last.get('boxes', 0)} boxes")
     return 0
+
+
+def _locked(out, fn) -> int:
+    """fn(run) with RUN/.lock held: one writer per run directory. A file or someone else's
+    directory is refused before the lock would be written into it."""
+    from .run import RunDir, RunDirError
+    run = RunDir(out)
+    if run.kind() in ("file", "foreign"):
+        _check_out(run)
+    try:
+        with run.lock():
+            return fn(run)
+    except RunDirError as e:
+        raise _Fail(str(e), 3) from None
+
+
+def cmd_train(a) -> int:
+    if a.resume:
+        if a.out is not None and Path(a.out) != Path(a.resume):
+            raise _Fail(f"--out {a.out} with --resume {a.resume}: a resumed run stays in its directory", 2)
+        from .run import RunDir
+        if RunDir(a.resume).kind() != "run":
+            raise _Fail(f"--resume: {a.resume}: not a star run directory (no config.json written by star)", 3)
+        return _locked(a.resume, lambda run: _train(a, run))
+    if a.out is None:
+        cfg = _build_config(a)
+        a.out = f"runs/{cfg.run.env_id}-{cfg.run.algo}-s{cfg.run.seed}"
+    return _locked(a.out, lambda run: _train(a, run))
 
 
 def cmd_eval(a) -> int:
@@ -144,14 +233,22 @@ def cmd_plot(a) -> int:
 def cmd_demo(a) -> int:
     ns = argparse.Namespace(env="PointMaze-v0", algo="star", domain=None, steps=a.steps, seed=0, out=a.out,
                             config=None, set=[], resume=None, no_progress=False)
-    if (Path(a.out) / "checkpoint.pt").exists():
-        raise _Fail(f"--out: {a.out} already holds a run; remove it or pick another --out", 2)
-    cmd_train(ns)
-    return cmd_plot(argparse.Namespace(runs=[a.out], out=None))
+
+    def train_and_plot(run) -> int:
+        _train(ns, run)
+        return cmd_plot(argparse.Namespace(runs=[a.out], out=None))
+    return _locked(a.out, train_and_plot)
+
+
+def _terminated(signum, frame):
+    raise KeyboardInterrupt  # SIGTERM unwinds like Ctrl-C: locks released, atomic writes finished or undone
 
 
 def main(argv=None) -> int:
+    import signal
     a = _parser().parse_args(argv)
+    main_thread = threading.current_thread() is threading.main_thread()
+    before = signal.signal(signal.SIGTERM, _terminated) if main_thread else None
     try:
         return {"train": cmd_train, "eval": cmd_eval, "plot": cmd_plot, "demo": cmd_demo}[a.cmd](a)
     except _Fail as e:
@@ -160,6 +257,9 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print(f"\nstar {a.cmd}: interrupted; the last checkpoint is kept (continue with --resume)", file=sys.stderr)
         return 130
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, before)
 
 
 if __name__ == "__main__":

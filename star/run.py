@@ -17,27 +17,67 @@
     RUN/snapshots/step_{step:09d}/  partition.json, forward_model.pt, goal_sequences.json as
                              they were at that evaluation (same bytes; agents with a partition
                              only): what `verify history` audits
+    RUN/.lock                {"pid", "host", "started"} of the process writing the run, while it writes
 Partition indices in goal_sequences.json and qtable.npy follow partition.json's order.
+
+One writer per run directory (`RunDir.lock`): the lock file appears atomically, already holding
+its JSON (written to a temporary file, then hard-linked to RUN/.lock, which fails if one is
+there), and its writer holds an `fcntl.flock` on it while it lives. A second writer is refused
+(`RunLockedError`) naming the holder. A lock whose flock is free and whose pid is not alive on
+this host was left by a killed process: it is reported and taken over. A lock from another host
+cannot be checked from here: it is refused, with what to do.
+
+What marks a run directory (`RunDir.kind`): config.json holding {"config": {...}, "sources":
+{...}}, the first file a run writes. A directory with anything else in it (besides a stale
+.lock) is someone else's and is never written into.
 """
 from __future__ import annotations
 
+import contextlib
 import csv
+import fcntl
 import io
 import json
+import os
 import pickle
+import socket
+import sys
+import tempfile
+import time
 from collections import deque
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from reach.files import atomic_write_bytes, atomic_write_text  # one implementation, shared
+from reach.files import atomic_write_bytes, atomic_write_text, json_loads  # one implementation, shared
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "RunDir", "RunDirError"]
+__all__ = ["atomic_write_bytes", "atomic_write_text", "RunDir", "RunDirError", "RunLockedError"]
 
 
 class RunDirError(ValueError):
     pass
+
+
+class RunLockedError(RunDirError):
+    """Another process writes this run directory (or may: a lock from another host)."""
+
+
+LOCK = ".lock"
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    return True
+
+
+def _holder(info: dict) -> str:
+    return f"pid {info.get('pid', '?')} on {info.get('host', '?')} since {info.get('started', '?')}"
 
 
 _NDARRAY = "__ndarray__"  # a numpy array in a checkpoint: {"__ndarray__": tensor}
@@ -76,9 +116,135 @@ AUDITED = ("partition.json", "forward_model.pt", "goal_sequences.json")
 class RunDir:
     def __init__(self, path):
         self.path = Path(path)
+        self._lock_fd: int | None = None
+        self._lock_depth = 0
 
     def __truediv__(self, name: str) -> Path:
         return self.path / name
+
+    # ----------------------------------------------------------------------------- one writer
+    @contextlib.contextmanager
+    def lock(self):
+        """Hold RUN/.lock while the block writes the run (creating RUN if needed); re-entrant on
+        this object. Released on return, on any exception (KeyboardInterrupt included; the CLI
+        turns SIGTERM into one). Raises RunLockedError if another live process holds it."""
+        if self._lock_depth:
+            self._lock_depth += 1
+            try:
+                yield self
+            finally:
+                self._lock_depth -= 1
+            return
+        self._acquire()
+        self._lock_depth = 1
+        try:
+            yield self
+        finally:
+            self._lock_depth = 0
+            self._release()
+
+    def _acquire(self) -> None:
+        if self.path.exists() and not self.path.is_dir():
+            raise RunDirError(f"{self.path}: is a file, not a run directory")
+        self.path.mkdir(parents=True, exist_ok=True)
+        lock = self / LOCK
+        info = {"pid": os.getpid(), "host": socket.gethostname(),
+                "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+        fd, tmp = tempfile.mkstemp(dir=self.path, prefix=f"{LOCK}.", suffix=".tmp")
+        try:
+            os.write(fd, json.dumps(info).encode())
+            os.fsync(fd)
+            with contextlib.suppress(OSError):  # a filesystem without flock: the pid check alone decides
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # held through the link: no unlocked moment
+            for _ in range(3):
+                try:
+                    os.link(tmp, lock)  # atomic, and fails if a lock is there
+                    self._lock_fd, fd = fd, None
+                    return
+                except FileExistsError:
+                    self._take_over_if_stale(lock)
+            raise RunLockedError(f"{lock}: could not take the lock (it keeps changing hands)")
+        finally:
+            os.unlink(tmp)
+            if fd is not None:
+                os.close(fd)
+
+    def _take_over_if_stale(self, lock: Path) -> None:
+        """Remove `lock` if its writer is dead; else raise RunLockedError naming it."""
+        try:
+            fd = os.open(lock, os.O_RDONLY)
+        except FileNotFoundError:  # released meanwhile: try again
+            return
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                flock_free = True
+            except BlockingIOError:
+                flock_free = False
+            except OSError:  # no flock on this filesystem: the pid check alone decides
+                flock_free = True
+            try:
+                info = json.loads(os.read(fd, 4096).decode())
+                info = info if isinstance(info, dict) else {}
+            except (ValueError, UnicodeDecodeError):
+                info = {}
+            pid, host = info.get("pid"), info.get("host")
+            if not flock_free:
+                raise RunLockedError(f"{self.path}: another process writes this run ({_holder(info)}); "
+                                     "wait for it to end, or use another --out")
+            if host != socket.gethostname():
+                raise RunLockedError(f"{lock}: locked by {_holder(info)}, another host, which cannot be checked "
+                                     f"from here; if that process is gone, remove {lock}")
+            if isinstance(pid, int) and not isinstance(pid, bool) and _pid_alive(pid):
+                raise RunLockedError(f"{self.path}: another process writes this run ({_holder(info)}); "
+                                     "wait for it to end, or use another --out")
+            # Dead writer. Unlink only the file we checked (it may have been replaced meanwhile).
+            with contextlib.suppress(FileNotFoundError):
+                if os.stat(lock).st_ino == os.fstat(fd).st_ino:
+                    os.unlink(lock)
+                    print(f"star: {lock}: stale lock of {_holder(info)} (that process is gone); taken over",
+                          file=sys.stderr)
+        finally:
+            os.close(fd)
+
+    def _release(self) -> None:
+        fd, self._lock_fd = self._lock_fd, None
+        if fd is None:
+            return
+        try:
+            lock = self / LOCK
+            with contextlib.suppress(FileNotFoundError):
+                if os.stat(lock).st_ino == os.fstat(fd).st_ino:
+                    os.unlink(lock)
+        finally:
+            os.close(fd)
+
+    # ----------------------------------------------------------------------------- what is there
+    def kind(self) -> str:
+        """What `path` is, for a writer about to start a run there: "absent", "empty" (a lock and
+        a lock's temporary file do not count), "file", "run" (a run of ours: config.json as `write_config`
+        writes it) or "foreign" (anything else: never written into)."""
+        if not self.path.exists():
+            return "absent"
+        if not self.path.is_dir():
+            return "file"
+        names = {p.name for p in self.path.iterdir() if p.name != LOCK and not p.name.startswith(LOCK + ".")}
+        if not names:
+            return "empty"
+        try:
+            d = json.loads((self / "config.json").read_text(encoding="utf-8"))
+        except (OSError, ValueError, RecursionError):
+            return "foreign"
+        ours = isinstance(d, dict) and isinstance(d.get("config"), dict) and isinstance(d.get("sources"), dict)
+        return "run" if ours else "foreign"
+
+    def last_logged_step(self) -> int | None:
+        """The step of log.csv's last row (None without one): how far the run got."""
+        try:
+            rows = self.read_log()
+        except (RunDirError, OSError, ValueError):
+            return None
+        return int(rows[-1]["step"]) if rows and "step" in rows[-1] else None
 
     def write_config(self, cfg) -> None:
         atomic_write_text(self / "config.json", json.dumps({"config": cfg.to_dict(), "sources": cfg.sources()}, indent=1))
@@ -89,8 +255,8 @@ class RunDir:
         if not p.exists():
             raise RunDirError(f"{self.path}: no config.json; is this a run directory?")
         try:
-            return Config.from_dict(json.loads(p.read_text())["config"])
-        except (json.JSONDecodeError, KeyError, ValueError) as e:
+            return Config.from_dict(json_loads(p.read_text(encoding="utf-8"))["config"])
+        except (KeyError, TypeError, ValueError) as e:  # JSONDecodeError and ConfigError are ValueErrors
             raise RunDirError(f"{p}: unreadable config ({e})") from None
 
     def save_checkpoint(self, state: dict) -> None:

@@ -17,10 +17,26 @@ import torch
 
 import envs  # noqa: F401  (registers the environments)
 from .algos import make_agent
-from .config import Config
-from .run import RunDir
+from .config import Config, ConfigError
+from .run import RunDir, RunDirError
 
-__all__ = ["Trainer", "evaluate"]
+__all__ = ["Trainer", "evaluate", "RunFinished", "RESUME_KEYS"]
+
+# What a checkpoint must hold to be resumed (`Trainer.state_dict` and the env's RNG before reset).
+CHECKPOINT_KEYS = frozenset({"agent", "step", "episode", "next_eval", "next_ckpt", "rows", "last_success", "wall",
+                             "torch_rng", "obs", "ep_stats", "env_rng_before_reset"})
+# Config keys `--resume` may change: they change how fast or how often the run saves, not what it
+# computes. Every other key is the run's own (its seed, env, algorithm, hyperparameters).
+RESUME_KEYS = frozenset({"run.steps", "run.threads", "run.checkpoint_every"})
+
+
+class RunFinished(RunDirError):
+    """The run is at or beyond the step budget asked for: nothing to train, nothing written."""
+
+    def __init__(self, path, step: int, steps: int):
+        self.step, self.steps = step, steps
+        super().__init__(f"{path}: already at step {step} (budget {steps}): nothing to train; "
+                         f"give --steps above {step} to continue it")
 
 
 def evaluate(agent, env, episodes: int, seed: int, record: int = 0):
@@ -76,7 +92,9 @@ class Progress:
 
 class Trainer:
     def __init__(self, cfg: Config, out, progress: bool = True, tensorboard: bool = True):
-        self.cfg, self.run = cfg, RunDir(out)
+        """Builds the agent and envs; writes nothing (`learn` writes, holding the run's lock).
+        `out` is a path or a `RunDir` (the caller's, when it already holds the lock)."""
+        self.cfg, self.run = cfg, out if isinstance(out, RunDir) else RunDir(out)
         seed = cfg.run.seed
         if cfg.run.flush_denormal:
             # Adam's moments of units whose gradient is zero (dead ReLUs) decay geometrically into
@@ -98,24 +116,49 @@ class Trainer:
         self.obs, info = self.env.reset(seed=seed)
         self.agent.reset(self.obs, info)
         self.progress = Progress(cfg.run.steps, progress)
-        self.tb = _tensorboard(self.run.path) if tensorboard else None
+        self.tensorboard, self.tb = tensorboard, None  # opened by learn: it writes RUN/tb
         self.ep_stats: list[float] = []
         self.refined = {"analysed_pairs": 0, "splits": 0}  # cumulative, from end_episode's stats
 
     # ----------------------------------------------------------------------------- resume
     @classmethod
-    def resume(cls, out, progress: bool = True, steps: int | None = None) -> "Trainer":
-        run = RunDir(out)
+    def resume(cls, out, progress: bool = True, steps: int | None = None, overrides: dict | None = None) -> "Trainer":
+        """The run in `out` at its last checkpoint, to continue to `steps` (default: its own
+        budget) with `overrides` (keys of RESUME_KEYS only) applied. RunDirError if the
+        checkpoint is not one of this run's, RunFinished if it is at or beyond `steps` already."""
+        run = out if isinstance(out, RunDir) else RunDir(out)
         cfg = run.read_config()
         state = run.load_checkpoint()
+        ck = run / "checkpoint.pt"
+        missing = sorted(CHECKPOINT_KEYS - set(state)) if isinstance(state, dict) else ["all"]
+        if missing:
+            raise RunDirError(f"{ck}: not a complete checkpoint (missing {', '.join(missing)}); it cannot be resumed")
+        made_by = (state.get("env_id", cfg.run.env_id), state.get("algo", cfg.run.algo))  # absent: older ones
+        if made_by != (cfg.run.env_id, cfg.run.algo):
+            raise RunDirError(f"{ck}: a checkpoint of {made_by[0]} / {made_by[1]}, but {run / 'config.json'} is a "
+                              f"{cfg.run.env_id} / {cfg.run.algo} run; it cannot be resumed here")
+        bad = sorted(set(overrides or {}) - RESUME_KEYS)
+        if bad:
+            raise ConfigError(f"{', '.join(bad)} cannot change on --resume (only {', '.join(sorted(RESUME_KEYS))} "
+                             "can: the rest would make the resumed run a different one)")
+        over = dict(overrides or {})
         if steps is not None:
-            cfg.run.steps = steps
-        tr = cls(cfg, out, progress)
-        tr.load_state_dict(state)
+            over["run.steps"] = steps
+        cfg = cfg.override(over)
+        if state["step"] >= cfg.run.steps:
+            raise RunFinished(run.path, state["step"], cfg.run.steps)
+        tr = cls(cfg, run, progress)
+        try:
+            tr.load_state_dict(state)
+        except (KeyError, IndexError, TypeError, ValueError, RuntimeError) as e:
+            why = str(e).splitlines()[0][:160] if str(e) else type(e).__name__
+            raise RunDirError(f"{ck}: does not fit the agent of {run / 'config.json'} ({why}); "
+                              "it cannot be resumed") from None
         return tr
 
     def state_dict(self) -> dict:
-        return {"agent": self.agent.state_dict(), "step": self.step, "episode": self.episode,
+        return {"env_id": self.cfg.run.env_id, "algo": self.cfg.run.algo,
+                "agent": self.agent.state_dict(), "step": self.step, "episode": self.episode,
                 "next_eval": self.next_eval, "next_ckpt": self.next_ckpt, "rows": list(self.rows),
                 "last_success": self.last_success, "wall": self.wall + time.perf_counter() - self._t0,
                 "env_rng": self.env.unwrapped.np_random.bit_generator.state, "torch_rng": torch.get_rng_state(),
@@ -140,9 +183,21 @@ class Trainer:
 
     # ----------------------------------------------------------------------------- loop
     def learn(self) -> "Trainer":
+        """Train to cfg.run.steps, holding RUN/.lock throughout (RunLockedError if another
+        process writes the run)."""
+        with self.run.lock():
+            try:
+                return self._learn()
+            finally:
+                if self.tb is not None:
+                    self.tb.close()
+                    self.tb = None
+
+    def _learn(self) -> "Trainer":
         cfg, env, agent = self.cfg, self.env, self.agent
-        self.run.path.mkdir(parents=True, exist_ok=True)
         self.run.write_config(cfg)
+        if self.tensorboard and self.tb is None:
+            self.tb = _tensorboard(self.run.path)
         self._t0 = time.perf_counter()
         while self.step < cfg.run.steps:
             a = agent.act(self.obs, explore=True)
