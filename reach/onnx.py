@@ -175,7 +175,13 @@ def _fold(node, args: list[np.ndarray], path: Path) -> list[np.ndarray]:
 def load_onnx(path: str | os.PathLike) -> Network:
     """Read a fully connected ReLU network from an ONNX file (see the module docstring for the
     supported ops). The result computes the same function as the graph in exact arithmetic."""
-    path = Path(path)
+    # numpy's overflow / invalid-cast warnings on a corrupt file's constants would print before
+    # the one error that matters: non-finite weights are refused once, after folding
+    with np.errstate(all="ignore"):
+        return _load_onnx(Path(path))
+
+
+def _load_onnx(path: Path) -> Network:
     model = _load_model(path)
     _, numpy_helper = _onnx()
     inp = _graph_input(model, path)

@@ -159,3 +159,15 @@ def test_pickle_renamed_to_onnx_is_refused_and_never_run(tmp_path):
     with pytest.raises(OnnxImportError, match="model.onnx: not a readable ONNX file"):
         load_onnx(p)
     assert not marker.exists()
+
+
+def test_a_corrupt_constant_is_one_error_without_numpy_warnings_before_it(tmp_path):
+    """A constant divided by a zeroed one when folded (as a byte flip can make it) is the error
+    'non-finite weights', and numpy's divide-by-zero warning is not printed before it."""
+    import warnings
+    p = _save(tmp_path, [helper.make_node("Div", ["c1", "c2"], ["c"]), helper.make_node("MatMul", ["x", "c"], ["y"])],
+              {"c1": np.full((2, 1), 3.0), "c2": np.zeros((2, 1))}, 2, 1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # any warning fails the test
+        with pytest.raises(OnnxImportError, match="non-finite"):
+            load_onnx(p)
