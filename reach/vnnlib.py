@@ -25,6 +25,7 @@ Errors are `VnnlibError` with the file name and line number.
 
 from __future__ import annotations
 
+import gc
 import itertools
 import math
 import os
@@ -40,6 +41,7 @@ __all__ = ["VnnlibError", "VnnlibSpec", "read_vnnlib", "parse_vnnlib"]
 
 _MAX_DISJUNCTS = 100_000
 _VAR = re.compile(r"^([XY])_(\d+)$")
+_TOKEN = re.compile(r"\(|\)|[^\s()]+")
 
 
 class VnnlibError(ValueError):
@@ -61,33 +63,33 @@ class _Tok:
 
 
 def _tokenize(text: str, where: str) -> list:
-    """Nested lists of `_Tok` (atoms) from s-expressions; each list remembers its opening line."""
-    stack: list[list] = [[]]
-    lines: list[int] = []
+    """Nested lists of `_Tok` (atoms) from s-expressions; each list remembers its opening line.
+    A list is appended to its parent when opened and filled in place: nothing is copied."""
+    top: list = []
+    stack: list[list] = [top]
     for lineno, raw in enumerate(text.splitlines(), start=1):
         line = raw.split(";", 1)[0]
-        for m in re.finditer(r"\(|\)|[^\s()]+", line):
-            t = m.group(0)
+        for t in _TOKEN.findall(line):
             if t == "(":
-                stack.append([])
-                lines.append(lineno)
+                new = _List(lineno)
+                stack[-1].append(new)
+                stack.append(new)
             elif t == ")":
                 if len(stack) == 1:
                     raise VnnlibError(f"{where}:{lineno}: unbalanced ')'")
-                done = stack.pop()
-                stack[-1].append(_List(done, lines.pop()))
+                stack.pop()
             else:
                 stack[-1].append(_Tok(t, lineno))
     if len(stack) > 1:
-        raise VnnlibError(f"{where}:{lines[-1]}: '(' opened here is never closed")
-    return stack[0]
+        raise VnnlibError(f"{where}:{stack[-1].line}: '(' opened here is never closed")
+    return top
 
 
 class _List(list):
     """A parenthesised list; `line` is where its '(' is."""
 
-    def __init__(self, items, line: int):
-        super().__init__(items)
+    def __init__(self, line: int):
+        super().__init__()
         self.line = line
 
 
@@ -98,7 +100,37 @@ def _line(x) -> int:
 # A linear expression: ({var: coef}, const). A constraint: expr <= 0. A DNF: list of lists of constraints.
 
 
+def _fold(root, children, combine):
+    """combine(node, [values of its children]) for every node under `root`, children first, with
+    an explicit stack: a file may nest 500 `(and` deep, and Python's recursion stops at ~1000."""
+    done: list = []
+    stack = [(root, False)]
+    while stack:
+        node, ready = stack.pop()
+        kids = children(node)
+        if ready or not kids:
+            n = len(kids)
+            args = done[len(done) - n:] if n else []
+            del done[len(done) - n:]
+            done.append(combine(node, args))
+        else:
+            stack.append((node, True))
+            stack.extend((k, False) for k in reversed(kids))
+    return done[0]
+
+
 def _term(x, where, decl) -> tuple[dict, float]:
+    if isinstance(x, _Tok):  # the common case, without the fold's bookkeeping
+        return _term_node(x, [], where, decl)
+
+    def children(x):
+        return x[1:] if isinstance(x, _List) and x and isinstance(x[0], _Tok) else []
+
+    return _fold(x, children, lambda x, args: _term_node(x, args, where, decl))
+
+
+def _term_node(x, args, where, decl) -> tuple[dict, float]:
+    """One term from its arguments' values (already read)."""
     if isinstance(x, _Tok):
         m = _VAR.match(x.text)
         if m:
@@ -114,7 +146,7 @@ def _term(x, where, decl) -> tuple[dict, float]:
         return {}, v
     if not x or not isinstance(x[0], _Tok):
         raise VnnlibError(f"{where}:{_line(x)}: expected a term, got an empty or nested list")
-    op, args = x[0].text, [_term(a, where, decl) for a in x[1:]]
+    op = x[0].text
     if op == "+" and args:
         return _add(args)
     if op == "-" and len(args) == 1:
@@ -143,8 +175,26 @@ def _scale(t, s):
     return {v: a * s for v, a in t[0].items()}, t[1] * s
 
 
+def _and(parts: list[list[list]], where: str, line: int) -> list[list]:
+    """DNF of a conjunction from its parts' DNFs: one disjunct per choice of one from each part.
+    Linear in the output's size (no list copied per part: 100k one-constraint parts are fine)."""
+    size = math.prod(len(p) for p in parts)
+    if size > _MAX_DISJUNCTS:
+        raise VnnlibError(f"{where}:{line}: the formula expands to {size} disjuncts (more than {_MAX_DISJUNCTS})")
+    return [list(itertools.chain.from_iterable(combo)) for combo in itertools.product(*parts)]
+
+
 def _formula(x, where, decl) -> list[list]:
     """DNF of a formula: a list of conjunctions, each a list of (expr <= 0, line)."""
+    def children(x):
+        ok = isinstance(x, _List) and x and isinstance(x[0], _Tok) and x[0].text in ("and", "or")
+        return x[1:] if ok else []
+
+    return _fold(x, children, lambda x, args: _formula_node(x, args, where, decl))
+
+
+def _formula_node(x, parts, where, decl) -> list[list]:
+    """One formula's DNF from its sub-formulas' DNFs (already read)."""
     if not isinstance(x, _List) or not x or not isinstance(x[0], _Tok):
         raise VnnlibError(f"{where}:{_line(x)}: expected a formula like (<= X_0 1.0), (and ...) or (or ...)")
     op = x[0].text
@@ -155,18 +205,27 @@ def _formula(x, where, decl) -> list[list]:
         e = _add([s, _scale(t, -1.0)]) if op in ("<=", "<") else _add([t, _scale(s, -1.0)])
         return [[(e, x.line)]]
     if op == "and":
-        parts = [_formula(a, where, decl) for a in x[1:]]
-        size = math.prod(len(p) for p in parts)
-        if size > _MAX_DISJUNCTS:
-            raise VnnlibError(f"{where}:{x.line}: the formula expands to {size} disjuncts (more than {_MAX_DISJUNCTS})")
-        return [sum(combo, []) for combo in itertools.product(*parts)]
+        return _and(parts, where, x.line)
     if op == "or":
-        return [conj for a in x[1:] for conj in _formula(a, where, decl)]
+        return [conj for p in parts for conj in p]
     raise VnnlibError(f"{where}:{x.line}: unsupported formula operator {op!r}")
 
 
 def parse_vnnlib(text: str, where: str = "<vnnlib>") -> VnnlibSpec:
-    """Parse VNN-LIB text (see the module docstring); `where` names the source in errors."""
+    """Parse VNN-LIB text (see the module docstring); `where` names the source in errors.
+    Time linear in the text's size (a 100k-assert file: about a second)."""
+    # The parse allocates millions of small acyclic objects; the cyclic garbage collector
+    # would rescan all of them on every collection (2.5x the parse time at 100k asserts).
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        return _parse(text, where)
+    finally:
+        if enabled:
+            gc.enable()
+
+
+def _parse(text: str, where: str) -> VnnlibSpec:
     decl: dict[str, int] = {}
     asserts = []
     for item in _tokenize(text, where):
@@ -201,12 +260,14 @@ def parse_vnnlib(text: str, where: str = "<vnnlib>") -> VnnlibSpec:
     if not asserts:
         raise VnnlibError(f"{where}: no assert: the input region is unbounded")
 
-    dnf: list[list] = [[]]
+    # The asserts are one conjunction (read as one `and`: each disjunct built once, not copied per assert)
+    parts, size = [], 1
     for a in asserts:
-        part = _formula(a, where, decl)
-        if len(dnf) * len(part) > _MAX_DISJUNCTS:
+        parts.append(_formula(a, where, decl))
+        size *= len(parts[-1])
+        if size > _MAX_DISJUNCTS:
             raise VnnlibError(f"{where}:{a.line}: the asserts expand to more than {_MAX_DISJUNCTS} disjuncts")
-        dnf = [c + p for c in dnf for p in part]
+    dnf = _and(parts, where, asserts[0].line)
 
     grouped: dict[tuple, list] = {}
     for conj in dnf:

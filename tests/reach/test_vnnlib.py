@@ -87,3 +87,41 @@ def test_zero_bounds_are_positive_zero():
     import math
     box = s.cases[0][0]
     assert [math.copysign(1, v) for v in box.upper.tolist()] == [1.0, 1.0]
+
+
+def test_deeply_nested_formulas_and_terms_parse_without_recursion():
+    """500 nested `(and` and a 2000-deep `(+` are valid VNN-LIB: read exactly, no RecursionError."""
+    nested_and = DECL + "(assert " + "(and " * 500 + "(>= X_0 0) (<= X_0 1) (>= X_1 0) (<= X_1 1) (<= Y_0 Y_1)" \
+        + ")" * 500 + ")"
+    (box, polys), = parse_vnnlib(nested_and).cases
+    assert box.lower.tolist() == [0.0, 0.0] and box.upper.tolist() == [1.0, 1.0]
+    assert polys[0][0].tolist() == [[1.0, -1.0]] and polys[0][1].tolist() == [0.0]
+    deep_term = DECL + "(assert (and (>= X_0 0) (<= X_0 1) (>= X_1 0) (<= X_1 1)))\n(assert (<= " + "(+ 1 " * 2000 \
+        + "Y_0" + ")" * 2000 + " 0))"
+    (_, polys), = parse_vnnlib(deep_term).cases
+    assert polys[0][0].tolist() == [[1.0, 0.0]] and polys[0][1].tolist() == [-2000.0]
+
+
+def _many_asserts(n: int) -> str:
+    return DECL + "(assert (and (>= X_0 0) (<= X_0 1) (>= X_1 0) (<= X_1 1)))\n" + "".join(
+        f"(assert (<= Y_0 {i}))\n" for i in range(n))
+
+
+def test_parsing_time_is_linear_in_the_number_of_asserts():
+    """24 times the asserts take about 24 times as long (the DNF was copied per assert: over 120x
+    here, and 100k asserts took 46 s). Best of three each, and a bound of 60x (2.5 times the
+    linear ratio): a loaded machine slows both sizes alike, quadratic parsing exceeds it."""
+    import time
+
+    def best(n):
+        text = _many_asserts(n)
+        ts = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            spec = parse_vnnlib(text)
+            ts.append(time.perf_counter() - t0)
+        assert spec.cases[0][1][0][0].shape == (n, 2)
+        return min(ts)
+
+    small, large = best(1_000), best(24_000)
+    assert large / small < 60, (small, large)
