@@ -17,6 +17,8 @@ from typing import Sequence
 
 import torch
 
+from .files import find_bool, json_loads
+
 __all__ = ["Box"]
 
 _MAX_VERTEX_DIM = 20  # 2^20 vertices per box is already a million points
@@ -293,7 +295,7 @@ class Box:
     @classmethod
     def from_json(cls, text: str) -> "Box":
         try:
-            d = json.loads(text)
+            d = json_loads(text)
         except json.JSONDecodeError as e:
             raise ValueError(f"Box.from_json: not valid JSON ({e})") from None
         return cls.from_dict(d)
@@ -305,6 +307,11 @@ class Box:
         dtype = {"float64": torch.float64, "float32": torch.float32}.get(d.get("dtype", "float64"))
         if dtype is None:
             raise ValueError(f"Box.from_json: unsupported dtype {d.get('dtype')!r}; use float32 or float64")
+        for key in ("lower", "upper"):
+            where = find_bool(d[key])
+            if where is not None:
+                raise ValueError(f"Box.from_json: {key}{where if where.startswith('[') else ''} is a boolean, "
+                                 "expected a number")
         try:
             lo = torch.tensor(d["lower"], dtype=torch.float64)
             hi = torch.tensor(d["upper"], dtype=torch.float64)

@@ -148,8 +148,8 @@ def _resume(a, run):
         raise _Fail(f"--set: {e}" if a.set else str(e), 2) from None
 
 
-def _train(a, run) -> int:
-    """Train (or resume) into `run`, which the caller holds locked."""
+def _train(a, run, cfg=None) -> int:
+    """Train (or resume) into `run`, which the caller holds locked; `cfg` for a new run."""
     from .train import RunFinished, Trainer
     if a.resume:
         try:
@@ -161,7 +161,7 @@ def _train(a, run) -> int:
             return 0
     else:
         _check_out(run)
-        tr = Trainer(_build_config(a), run, progress=not a.no_progress)
+        tr = Trainer(cfg if cfg is not None else _build_config(a), run, progress=not a.no_progress)
     tr.learn()
     last = tr.rows[-1] if tr.rows else {}
     print(f"{tr.run.path}: {tr.step} steps, last eval success {last.get('success', float('nan')):.2f}, "
@@ -188,13 +188,16 @@ def cmd_train(a) -> int:
         if a.out is not None and Path(a.out) != Path(a.resume):
             raise _Fail(f"--out {a.out} with --resume {a.resume}: a resumed run stays in its directory", 2)
         from .run import RunDir
+        if a.steps is not None:
+            _steps(a.steps)  # a bad value fails before the run is read
+        _sets(a.set)
         if RunDir(a.resume).kind() != "run":
             raise _Fail(f"--resume: {a.resume}: not a star run directory (no config.json written by star)", 3)
         return _locked(a.resume, lambda run: _train(a, run))
+    cfg = _build_config(a)  # a bad value fails before anything is created
     if a.out is None:
-        cfg = _build_config(a)
         a.out = f"runs/{cfg.run.env_id}-{cfg.run.algo}-s{cfg.run.seed}"
-    return _locked(a.out, lambda run: _train(a, run))
+    return _locked(a.out, lambda run: _train(a, run, cfg))
 
 
 def cmd_eval(a) -> int:
@@ -234,8 +237,10 @@ def cmd_demo(a) -> int:
     ns = argparse.Namespace(env="PointMaze-v0", algo="star", domain=None, steps=a.steps, seed=0, out=a.out,
                             config=None, set=[], resume=None, no_progress=False)
 
+    cfg = _build_config(ns)
+
     def train_and_plot(run) -> int:
-        _train(ns, run)
+        _train(ns, run, cfg)
         return cmd_plot(argparse.Namespace(runs=[a.out], out=None))
     return _locked(a.out, train_and_plot)
 

@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable
 
 from reach.bab import RATIO_DENOMINATORS, SPLITS
+from reach.files import json_loads
 
 __all__ = ["TD3Config", "TutorConfig", "CommanderConfig", "ForwardModelConfig", "RefineConfig", "HRACConfig",
            "SACConfig", "LessonConfig", "RunConfig", "Config", "SOURCES", "RULES", "CROSS_RULES", "read_value",
@@ -414,11 +415,15 @@ class Config:
         per-env defaults of `env_id` (the file's run.env_id if not given)."""
         path = Path(path)
         try:
-            text = path.read_text()
+            text = path.read_text(encoding="utf-8")
         except OSError as e:
             raise ConfigFileError(f"cannot read config file {path}: {e.strerror}") from None
+        except UnicodeDecodeError:
+            raise ConfigFileError(f"{path}: not a text file (not UTF-8)") from None
         try:
-            data = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
+            data = tomllib.loads(text) if path.suffix == ".toml" else json_loads(text)
+        except RecursionError:  # tomllib nests by recursion too
+            raise ConfigFileError(f"{path}: nested too deeply to read") from None
         except (json.JSONDecodeError, tomllib.TOMLDecodeError) as e:
             raise ConfigFileError(f"{path}: not valid {'TOML' if path.suffix == '.toml' else 'JSON'}: {e}") from None
         if not isinstance(data, dict):

@@ -13,10 +13,13 @@ Exit codes: 0 every check holds / unsat; 1 some check violated / sat; 2 unknown 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import io
 import json
 import math
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,7 +29,7 @@ import torch
 
 import reach
 from reach import Box, Network, NetworkFormatError
-from reach.files import atomic_write_bytes, atomic_write_text
+from reach.files import atomic_write_bytes, atomic_write_text, json_loads
 from reach.onnx import OnnxImportError, load_onnx
 from reach.vnnlib import VnnlibError, read_vnnlib
 
@@ -67,6 +70,34 @@ def _positive(s: str) -> float:
     if not (v > 0 and math.isfinite(v)):
         raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {s!r}")
     return v
+
+
+def _positive_int(s: str) -> int:
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {s!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {s!r}")
+    return v
+
+
+def _number_in(lo: float, hi: float, what: str):
+    """An argparse type: a finite float in [lo, hi] (NaN and infinities refused)."""
+    def parse(s: str) -> float:
+        try:
+            v = float(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {s!r}") from None
+        if not (math.isfinite(v) and lo <= v <= hi):
+            raise argparse.ArgumentTypeError(f"expected {what}, got {s!r}")
+        return v
+    return parse
+
+
+_ratio = _number_in(0.0, 1.0, "a ratio in [0, 1]")
+_share = _number_in(0.0, 1.0, "a share of the time in [0, 1]")
+_epsilon = _number_in(0.0, math.inf, "a finite number >= 0")
 
 
 def _exit_of(verdicts: list[str]) -> int:
@@ -376,16 +407,15 @@ def _parse_box(spec: str, n: int) -> Box:
         except (OSError, UnicodeDecodeError) as e:
             raise InputError(f"{p}: cannot read the box file ({type(e).__name__})") from None
     try:
-        d = json.loads(text)
+        d = json_loads(text)
     except json.JSONDecodeError as e:
         raise InputError(f"{where}: the box is not valid JSON ({e.msg} at line {e.lineno})") from None
     try:
         if isinstance(d, list):
             if not all(isinstance(r, list) and len(r) == 2 for r in d):
                 raise ValueError("a list box must be [[lower, upper], ...]")
-            box = Box([r[0] for r in d], [r[1] for r in d])
-        else:
-            box = Box.from_dict(d)
+            d = {"lower": [r[0] for r in d], "upper": [r[1] for r in d]}
+        box = Box.from_dict(d)
     except (ValueError, TypeError) as e:
         raise InputError(f"{where}: bad box: {e}") from None
     if box.lower.dim() != 1:
@@ -468,6 +498,8 @@ def decide_vnnlib(model: str, prop: str, timeout: float | None, domain: str, max
     deadline = t0 + timeout if timeout else None
     net = load_onnx(model)
     spec = read_vnnlib(prop)
+    if deadline is not None and time.perf_counter() >= deadline:  # the timeout covers loading too
+        return "timeout", None, None, {"load_s": round(time.perf_counter() - t0, 3)}
     if spec.n_inputs != net.input_dim or spec.n_outputs != net.output_dim:
         raise InputError(f"{prop}: declares {spec.n_inputs} inputs and {spec.n_outputs} outputs but {model} "
                          f"has {net.input_dim} inputs and {net.output_dim} outputs")
@@ -519,10 +551,38 @@ def decide_vnnlib(model: str, prop: str, timeout: float | None, domain: str, max
     return "unknown", None, None, info
 
 
+class _Deadline(BaseException):
+    """--timeout reached: raised by the alarm wherever the work is (loading included). A
+    BaseException, so that no `except Exception` on the way swallows it."""
+
+
+@contextlib.contextmanager
+def _alarm(seconds: float | None):
+    """Raise _Deadline after `seconds` of wall time (main thread only: elsewhere decide_vnnlib's
+    own checks, after loading and between runs, are the only ones)."""
+    if seconds is None or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def fire(signum, frame):
+        raise _Deadline()
+
+    before = signal.signal(signal.SIGALRM, fire)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, before)
+
+
 def cmd_vnnlib(args) -> int:
     try:
-        verdict, x, y, info = decide_vnnlib(args.model, args.property, args.timeout, args.domain, args.max_leaves, args.split,
-                                            args.attack_share)
+        with _alarm(args.timeout):
+            verdict, x, y, info = decide_vnnlib(args.model, args.property, args.timeout, args.domain, args.max_leaves,
+                                                args.split, args.attack_share)
+    except _Deadline:
+        verdict, x, y, info = "timeout", None, None, {"note": f"--timeout {args.timeout} s reached"}
     except (InputError, NetworkFormatError, VnnlibError, OSError) as e:
         if args.result:
             _write_result(args.result, "error")
@@ -592,12 +652,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     def pair_opts(q):
         q.add_argument("--timeout", type=_positive, default=None, help="seconds per pairwise check")
-        q.add_argument("--max-leaves", type=int, default=4096, help="input-splitting budget per check")
-        q.add_argument("--tau1", type=float, default=0.7, help="ratio at or above which a part reaches G_j")
-        q.add_argument("--tau2", type=float, default=0.01, help="ratio at or below which a part does not")
+        q.add_argument("--max-leaves", type=_positive_int, default=4096, help="input-splitting budget per check")
+        q.add_argument("--tau1", type=_ratio, default=0.7, help="ratio at or above which a part reaches G_j")
+        q.add_argument("--tau2", type=_ratio, default=0.01, help="ratio at or below which a part does not")
 
     def max_epsilon(q):
-        q.add_argument("--max-epsilon", type=float, default=None, help="fail condition (4) when epsilon exceeds this")
+        q.add_argument("--max-epsilon", type=_epsilon, default=None, help="fail condition (4) when epsilon exceeds this")
 
     q = sub.add_parser("pair", help="pairwise reachability (Definition 1) for G_I -> G_J")
     q.add_argument("run")
@@ -638,10 +698,10 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("property")
     q.add_argument("--timeout", type=_positive, default=None, help="seconds (VNN-COMP instance timeout)")
     q.add_argument("--result", help="write the VNN-COMP result file here")
-    q.add_argument("--max-leaves", type=int, default=1_000_000,
+    q.add_argument("--max-leaves", type=_positive_int, default=1_000_000,
                    help="input-splitting budget per input box (default 1e6: the timeout decides)")
     q.add_argument("--split", default="smear", choices=_SPLITS, help="reach.check's split heuristic (default smear)")
-    q.add_argument("--attack-share", type=float, default=0.5,
+    q.add_argument("--attack-share", type=_share, default=0.5,
                    help="share of the time for a second, falsification-minded run (interval, longest edge); 0 disables")
     q.add_argument("--verbose", action="store_true", help="print statistics to stderr")
     common(q)
@@ -650,7 +710,7 @@ def build_parser() -> argparse.ArgumentParser:
     q = sub.add_parser("soundness", help="property-based search for unsound bounds (reach.testing)")
     q.add_argument("--domain", type=_domain, action="append", help="repeat for several (default: all)")
     q.add_argument("--model", help="draw boxes for this model (reach file or .onnx) instead of random networks")
-    q.add_argument("--examples", type=int, default=100, help="cases drawn (default 100)")
+    q.add_argument("--examples", type=_positive_int, default=100, help="cases drawn (default 100)")
     q.add_argument("--seed", type=int, default=0)
     q.add_argument("--save", default="soundness-cases.json", help="where violating cases go")
     q.add_argument("--replay", help="re-check the cases saved in this file instead of drawing new ones")

@@ -31,6 +31,7 @@ from pathlib import Path
 import torch
 
 from reach import Box, Network, NetworkFormatError
+from reach.files import json_loads
 
 __all__ = ["RunFormatError", "Partition", "Episode", "Run", "load_run", "load_partition", "load_goal_sequences",
            "snapshots"]
@@ -89,7 +90,7 @@ def _read_json(path: Path):
     if path.is_dir():
         raise RunFormatError(path, "is a directory, expected a JSON file")
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
+        return json_loads(path.read_text(encoding="utf-8"))
     except UnicodeDecodeError:
         raise RunFormatError(path, "not a text file (not UTF-8 JSON)") from None
     except json.JSONDecodeError as e:

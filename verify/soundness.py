@@ -14,6 +14,7 @@ from pathlib import Path
 import torch
 
 from reach import Affine, Box, Network
+from reach.files import find_bool, json_loads
 
 __all__ = ["campaign", "save_cases", "load_cases", "replay"]
 
@@ -24,6 +25,13 @@ def _net_to_dict(net: Network) -> dict:
 
 
 def _net_from_dict(d: dict) -> Network:
+    if not isinstance(d, dict) or not all(isinstance(d.get(k), list) for k in ("weights", "biases", "relu")):
+        raise ValueError("network must be an object with lists 'weights', 'biases' and 'relu'")
+    if not len(d["weights"]) == len(d["biases"]) == len(d["relu"]):
+        raise ValueError("network: 'weights', 'biases' and 'relu' differ in length")
+    for k in ("weights", "biases"):
+        if (at := find_bool(d[k])) is not None:
+            raise ValueError(f"network {k}{at} is a boolean, expected a number")
     return Network([Affine(torch.tensor(W, dtype=torch.float64), torch.tensor(b, dtype=torch.float64), bool(r))
                     for W, b, r in zip(d["weights"], d["biases"], d["relu"])])
 
@@ -69,10 +77,12 @@ def load_cases(path: str | Path) -> list[dict]:
     """Cases from a file written by `save_cases`; ValueError with the problem otherwise."""
     path = Path(path)
     try:
-        d = json.loads(path.read_text(encoding="utf-8"))
+        d = json_loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ValueError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not a soundness case file (not valid JSON: {e.msg})") from None
+    except (OSError, UnicodeDecodeError) as e:
         raise ValueError(f"{path}: not a soundness case file ({type(e).__name__})") from None
     if not isinstance(d, dict) or d.get("format") != "verify.soundness" or not isinstance(d.get("cases"), list):
         raise ValueError(f"{path}: not a soundness case file (expected format 'verify.soundness')")
@@ -83,14 +93,38 @@ def replay(cases: list[dict], where: str = "<cases>") -> list[tuple[dict, object
     """Re-check every saved case with its domain, the saved input among the points tried."""
     from reach.testing import candidate_points, check_sound
 
+    import reach
+
     out = []
     for k, c in enumerate(cases):
+        case = f"{where}: case {k}"
+        if not isinstance(c, dict):
+            raise ValueError(f"{case} is {type(c).__name__}, expected an object")
+        for key in ("domain", "network", "box", "input"):
+            if key not in c:
+                raise ValueError(f"{case} has no {key!r}")
+        dom = c["domain"]
+        if not isinstance(dom, str) or dom not in reach.DOMAINS:
+            raise ValueError(f"{case}: domain {json.dumps(dom)[:60]} is not a domain name; "
+                             f"available: {', '.join(sorted(reach.DOMAINS))}")
         try:
             net = _net_from_dict(c["network"])
             box = Box.from_dict(c["box"])
+            where_bool = find_bool(c["input"])
+            if where_bool is not None:
+                raise ValueError(f"input{where_bool} is a boolean, expected a number")
             x = torch.tensor([c["input"]], dtype=torch.float64)
-        except (KeyError, TypeError, ValueError) as e:
-            raise ValueError(f"{where}: case {k} is malformed ({e})") from None
+        except (KeyError, TypeError, ValueError, RuntimeError, IndexError) as e:
+            raise ValueError(f"{case} is malformed ({str(e).splitlines()[0][:160] if str(e) else type(e).__name__})") from None
+        if box.lower.dim() != 1 or box.dim != net.input_dim:
+            raise ValueError(f"{case}: the box has shape {tuple(box.shape)} but the network has {net.input_dim} inputs")
+        if x.shape != (1, net.input_dim):
+            raise ValueError(f"{case}: the input has {x.numel()} values but the network has {net.input_dim} inputs")
+        if not bool(torch.isfinite(x).all()):
+            raise ValueError(f"{case}: the input is not finite")
+        if not bool(box.contains(x[0])):
+            # a point outside the box says nothing about the box's bounds: bad input, not a violation
+            raise ValueError(f"{case}: the saved input lies outside the saved box")
         pts = {"saved": x, **candidate_points(net, box)}
-        out.append((c, check_sound(net, box, c["domain"], points=pts)))
+        out.append((c, check_sound(net, box, dom, points=pts)))
     return out

@@ -311,3 +311,14 @@ def test_resume_of_a_run_whose_config_json_holds_a_bad_value_fails_in_one_line(n
 def test_resume_with_bad_steps_exits_2_before_reading_the_run(no_training, tmp_path, capsys):
     assert main(["train", "--resume", str(tmp_path / "nowhere"), "--steps", "inf"]) == 2
     assert "run.steps" in _one_line_error(capsys)
+
+
+@pytest.mark.parametrize("name, text", [("deep.json", "[" * 100_000), ("deep.toml", "a = " + "[" * 100_000)])
+def test_a_deeply_nested_config_file_is_a_bad_file_not_a_recursion_error(tmp_path, capsys, name, text):
+    from star.cli import main
+    p = tmp_path / name
+    p.write_text(text)
+    assert main(["train", "--env", "PointMaze-v0", "--config", str(p), "--out", str(tmp_path / "run")]) == 3
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1 and "nested too deeply" in err
+    assert not (tmp_path / "run").exists()
