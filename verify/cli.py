@@ -568,7 +568,9 @@ def _alarm(seconds: float | None):
         raise _Deadline()
 
     before = signal.signal(signal.SIGALRM, fire)
-    signal.setitimer(signal.ITIMER_REAL, seconds)
+    # and again every 0.1 s: an exception raised where Python ignores it (a gc callback, a
+    # __del__) is lost, the next one is not
+    signal.setitimer(signal.ITIMER_REAL, seconds, 0.1)
     try:
         yield
     finally:
@@ -602,7 +604,7 @@ def cmd_vnnlib(args) -> int:
 
 def _write_result(path: str, text: str) -> None:
     try:
-        Path(path).write_text(text if text.endswith("\n") else text + "\n")
+        atomic_write_text(path, text if text.endswith("\n") else text + "\n")
     except OSError as e:
         raise InputError(f"{path}: cannot write the result file ({e.strerror})") from None
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 
 from reach import Affine, Box, Network
-from reach.files import find_bool, json_loads
+from reach.files import atomic_write_text, find_bool, json_loads
 
 __all__ = ["campaign", "save_cases", "load_cases", "replay"]
 
@@ -70,7 +70,7 @@ def campaign(domains: list[str], examples: int, seed: int, model: Network | None
 
 
 def save_cases(path: str | Path, cases: list[dict]) -> None:
-    Path(path).write_text(json.dumps({"format": "verify.soundness", "version": 1, "cases": cases}))
+    atomic_write_text(path, json.dumps({"format": "verify.soundness", "version": 1, "cases": cases}))
 
 
 def load_cases(path: str | Path) -> list[dict]:
