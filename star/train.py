@@ -221,6 +221,11 @@ class Trainer:
                     self.next_ckpt += cfg.run.checkpoint_every
                     self._checkpoint(rng_before)
             self.progress(self.step, self.last_success, agent.partition_size())
+        if not self.rows or self.rows[-1]["step"] != self.step:
+            # The budget ended inside an episode: its evaluation and artefacts are still written
+            # (log.csv, partition, F_k: what `verify` and `star plot` read). The checkpoint stays
+            # at the last episode start, the only point a run resumes from exactly.
+            self._evaluate()
         self.progress(self.step, self.last_success, agent.partition_size(), force=True)
         if self.progress.enabled:
             sys.stderr.write("\n")

@@ -72,6 +72,19 @@ def test_run_directory_holds_what_verify_audits(tmp_path):
     assert cfg["sources"]["refine.tau1"] == "paper Table 3"
 
 
+def test_a_budget_ending_inside_an_episode_still_leaves_its_evaluation_and_artefacts(tmp_path):
+    # Episodes are 500 steps: 600 ends inside the second one. Before, nothing but config.json and
+    # the checkpoint at 500 was written, so `verify audit` and `star plot` had nothing to read.
+    out = tmp_path / "run"
+    Trainer(_cfg(steps=600, **{"run.eval_every": 5000}), out, progress=False, tensorboard=False).learn()
+    rows = (out / "log.csv").read_text().splitlines()
+    assert rows[-1].startswith("600,"), rows
+    for f in ("partition.json", "forward_model.pt", "goal_sequences.json"):
+        assert (out / f).exists(), f
+    # The checkpoint is the episode start at 500: a resume continues from there exactly.
+    assert Trainer.resume(out, steps=1000, progress=False).step == 500
+
+
 def test_every_evaluation_leaves_a_snapshot_and_the_start_boxes(tmp_path):
     """What `verify history` reads: one snapshot per evaluation (log.csv row), the latest byte
     for byte the top-level files, and per Commander decision its start box beside its target."""
