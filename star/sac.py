@@ -104,10 +104,6 @@ class SAC:
         a, _ = self.actor(self._act_in, eps)
         return a[0].numpy().astype(np.float64)
 
-    @torch.no_grad()
-    def act_batch(self, x: torch.Tensor) -> torch.Tensor:
-        return self.actor(x, None)[0]
-
     # ----------------------------------------------------------------------------- learning
     def update(self, batch: dict | None = None) -> None:
         """One critic step, one actor step (and one temperature step with `learn_alpha`)."""

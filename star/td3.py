@@ -218,10 +218,6 @@ class TD3:
         m = self.max_action.numpy()
         return np.clip(a, -m, m)
 
-    @torch.no_grad()
-    def act_batch(self, x: torch.Tensor) -> torch.Tensor:
-        return self.actor(x)
-
     # ----------------------------------------------------------------------------- learning
     def update(self, batch: dict | None = None) -> None:
         """One TD3 step on `batch` (default: a fresh sample of the buffer)."""

@@ -273,10 +273,6 @@ class LESSON:
         out["a"] = b["a"]
         self.low.update(out)
 
-    def low_reward(self, subgoal: np.ndarray, next_obs: np.ndarray) -> float:
-        """-0.1 ||g - phi(s')|| under the current phi (what `_update_low` trains on)."""
-        return -self.lc.low_reward_scale * float(np.linalg.norm(subgoal - self.rep.embed(next_obs)))
-
     def _close_high(self, obs) -> None:
         hi, self.hi = self.hi, None
         if hi is None or not self._learn or hi["n"] < self.c:
