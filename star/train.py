@@ -67,27 +67,55 @@ def evaluate(agent, env, episodes: int, seed: int, record: int = 0):
 
 
 class Progress:
-    """One line on stderr, at most once a second."""
+    """The progress line on stderr: steps, steps/s, ETA, the last evaluation success, boxes.
 
-    def __init__(self, total: int, enabled: bool = True):
-        self.total, self.enabled = total, enabled
-        self.t_last = 0.0
-        self.t0, self.s0 = time.perf_counter(), None
+    On a terminal it is one live line, rewritten with "\\r" at most once a second. Anywhere else
+    (a file, a pipe, a CI log) it is a plain line every `every_s` seconds (default 10), each
+    ending in "\\n": a log of a 30,000-step demo is a few readable lines, not one line of
+    carriage returns. `stream` (default: sys.stderr, looked up at each write so that a
+    redirection made after construction is followed) and `clock` are there for tests."""
+
+    def __init__(self, total: int, enabled: bool = True, every_s: float = 10.0, stream=None,
+                 clock=time.perf_counter):
+        self.total, self.enabled, self.every_s = total, enabled, every_s
+        self._stream, self.clock = stream, clock
+        self.t0 = self.s0 = self.t_last = None
+        self.live = False  # whether the last line written is a "\\r" line left open
+
+    @property
+    def stream(self):
+        return self._stream if self._stream is not None else sys.stderr
+
+    def tty(self) -> bool:
+        isatty = getattr(self.stream, "isatty", None)
+        return bool(isatty and isatty())
 
     def __call__(self, step: int, success: float, n_boxes: int, force: bool = False) -> None:
-        now = time.perf_counter()
-        if self.s0 is None:
-            self.s0, self.t0 = step, now
-        if not self.enabled or (now - self.t_last < 1.0 and not force):
+        now = self.clock()
+        if self.s0 is None:  # the first call: rates and intervals count from here
+            self.s0, self.t0, self.t_last = step, now, now
+        if not self.enabled:
+            return
+        tty = self.tty()
+        if now - self.t_last < (1.0 if tty else self.every_s) and not force:
             return
         self.t_last = now
         rate = (step - self.s0) / max(now - self.t0, 1e-9)
         eta = (self.total - step) / rate if rate > 0 else math.inf
         eta_s = "?" if not math.isfinite(eta) else time.strftime("%H:%M:%S", time.gmtime(eta))
         succ = "-" if math.isnan(success) else f"{success:.2f}"
-        sys.stderr.write(f"\r{step:>9d}/{self.total} steps  {rate:6.0f} steps/s  ETA {eta_s}  "
-                         f"eval success {succ}  boxes {n_boxes}   ")
-        sys.stderr.flush()
+        line = (f"{step:>9d}/{self.total} steps  {rate:6.0f} steps/s  ETA {eta_s}  "
+                f"eval success {succ}  boxes {n_boxes}")
+        self.stream.write(f"\r{line}   " if tty else f"{line}\n")
+        self.live = tty
+        self.stream.flush()
+
+    def close(self) -> None:
+        """End the live line (terminal only: plain lines already end in "\\n")."""
+        if self.enabled and self.live:
+            self.stream.write("\n")
+            self.stream.flush()
+        self.live = False
 
 
 class Trainer:
@@ -227,8 +255,7 @@ class Trainer:
             # at the last episode start, the only point a run resumes from exactly.
             self._evaluate()
         self.progress(self.step, self.last_success, agent.partition_size(), force=True)
-        if self.progress.enabled:
-            sys.stderr.write("\n")
+        self.progress.close()
         return self
 
     def _evaluate(self) -> None:

@@ -1,5 +1,8 @@
 """Short runs on PointMaze-v0 (small networks, tiny budgets)."""
+import io
 import json
+import re
+import time
 
 import numpy as np
 import pytest
@@ -10,7 +13,7 @@ import envs  # noqa: F401
 import reach
 from star.cli import main
 from star.config import Config
-from star.train import Trainer
+from star.train import Progress, Trainer
 
 SMALL = {"controller.hidden": (32, 32), "tutor.hidden": (32, 32), "controller.batch_size": 64,
          "tutor.batch_size": 32, "run.eval_every": 500, "run.eval_episodes": 1, "run.start_steps": 300,
@@ -204,3 +207,60 @@ def test_checkpoint_round_trip_keeps_numpy_values(tmp_path):
     assert np.array_equal(back["a"], state["a"]) and back["a"].dtype == np.int64
     assert back["b"][0].dtype == bool and back["b"][1] == (1.5, 2)
     assert back["rng"] == state["rng"] and torch.equal(back["t"], state["t"])
+
+
+class _Clock:
+    """A clock that advances `dt` seconds each time it is read."""
+
+    def __init__(self, dt):
+        self.t, self.dt = 0.0, dt
+
+    def __call__(self):
+        self.t += self.dt
+        return self.t
+
+
+class _Terminal(io.StringIO):
+    def isatty(self):
+        return True
+
+
+def test_progress_off_a_terminal_is_one_plain_line_per_interval():
+    """To a file or a pipe: a line every `every_s` seconds, each ending in a newline, never a
+    carriage return; each still says steps, steps/s, ETA, the last success and the boxes."""
+    out = io.StringIO()
+    p = Progress(1000, stream=out, every_s=10.0, clock=_Clock(0.5))  # 1000 calls: 500 s
+    for step in range(1, 1001):
+        p(step, 0.25 if step > 500 else float("nan"), 7, force=step == 1000)
+    p.close()
+    text = out.getvalue()
+    assert "\r" not in text and text.endswith("\n")
+    lines = text.splitlines()
+    assert 49 <= len(lines) <= 51, len(lines)  # 500 s / 10 s, and the forced last line
+    assert all(re.search(r"\d+/1000 steps .* steps/s +ETA \S+ +eval success (-|0\.25) +boxes 7$", ln)
+               for ln in lines), lines[:3]
+    assert lines[-1].lstrip().startswith("1000/1000") and "eval success 0.25" in lines[-1]
+
+
+def test_progress_on_a_terminal_is_one_live_line():
+    out = _Terminal()
+    p = Progress(1000, stream=out, clock=_Clock(0.1))  # 100 s: at most one rewrite a second
+    for step in range(1, 1001):
+        p(step, float("nan"), 3)
+    p.close()
+    text = out.getvalue()
+    assert text.count("\n") == 1 and text.endswith("\n")
+    assert 95 <= text.count("\r") <= 101
+
+
+def test_training_with_stderr_to_a_pipe_writes_no_carriage_return(tmp_path, capsys):
+    """What `star train` and `star demo` write when stderr is captured (capsys is not a
+    terminal). Before, it was one long line of "\\r"-separated updates."""
+    t0 = time.perf_counter()
+    Trainer(_cfg(steps=600), tmp_path / "run", progress=True, tensorboard=False).learn()
+    wall = time.perf_counter() - t0
+    err = capsys.readouterr().err
+    assert "\r" not in err and err.endswith("\n")
+    lines = err.splitlines()
+    assert 1 <= len(lines) <= wall / 10 + 2, lines
+    assert lines[-1].lstrip().startswith("600/600 steps")
