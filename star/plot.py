@@ -11,17 +11,29 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.ticker import FuncFormatter  # noqa: E402
 import numpy as np  # noqa: E402
 
 from .run import RunDir, RunDirError  # noqa: E402
 
-__all__ = ["plot_runs", "learning_curves", "figure3"]
+__all__ = ["plot_runs", "learning_curves", "figure3", "steps_label"]
 
 
 # The rows of the learning-curve figure: log.csv column, axis label, whether it is a rate in [0, 1].
 CURVES = [("success", "success (eval goal)", True),
           ("ctrl_dist", "Controller distance\nto its subgoals", False),
           ("boxes", "partition size (boxes)", False)]
+
+
+def steps_label(x: float, pos=None) -> str:
+    """A step count as a short tick label: 500, 20k, 1.5M (k = 1e3, M = 1e6; at most three
+    significant digits, trailing zeros dropped). Full counts such as 1500000 run into each other
+    under a 5-inch-wide axis. `pos` is there for matplotlib's FuncFormatter."""
+    x = float(f"{x:.3g}")  # rounded first, so that 999,999 is 1M, not 1e+03k
+    for unit, scale in (("M", 1e6), ("k", 1e3)):
+        if abs(x) >= scale:
+            return f"{x / scale:.3g}{unit}"
+    return f"{x:.3g}"
 
 
 def learning_curves(runs: list[RunDir], out: Path) -> Path:
@@ -53,8 +65,9 @@ def learning_curves(runs: list[RunDir], out: Path) -> Path:
             ax.set(ylabel=label)
             if rate:
                 ax.set(ylim=(-0.02, 1.02), title=env)
+            ax.xaxis.set_major_formatter(FuncFormatter(steps_label))
             if row == len(rows) - 1:
-                ax.set(xlabel="env steps")
+                ax.set(xlabel="env steps (k = thousand, M = million)")
             if row == 0:
                 ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()

@@ -1,0 +1,41 @@
+"""`star plot`: its figure is written, and its step axis is readable."""
+import matplotlib.pyplot as plt
+import pytest
+
+from star.cli import main
+from star.config import Config
+from star.plot import steps_label
+from star.run import RunDir
+
+
+@pytest.mark.parametrize("x, label", [(0, "0"), (500, "500"), (1000, "1k"), (2500, "2.5k"), (20_000, "20k"),
+                                      (123_456, "123k"), (999_999, "1M"), (1_000_000, "1M"),
+                                      (1_500_000, "1.5M"), (12_500_000, "12.5M")])
+def test_step_ticks_are_short_in_thousands_and_millions(x, label):
+    assert steps_label(x) == label
+    assert steps_label(x, 3) == label  # as matplotlib's FuncFormatter calls it
+
+
+def _fake_run(path, steps):
+    """A run directory with config.json and log.csv only: all `star plot` reads."""
+    run = RunDir(path)
+    run.write_config(Config.for_env("PointMaze-v0").override({"run.steps": steps[-1]}))
+    run.write_log([{"step": s, "episode": i, "success": i / len(steps), "ctrl_dist": 1.0 / (i + 1),
+                    "boxes": 1 + i} for i, s in enumerate(steps)])
+    return path
+
+
+def test_plot_writes_the_learning_curves_with_the_step_axis_in_units(tmp_path, capsys, monkeypatch):
+    run = _fake_run(tmp_path / "run", [250_000 * k for k in range(1, 21)])  # to 5M steps
+    figures = []
+    close = plt.close
+    monkeypatch.setattr(plt, "close", lambda fig=None: (figures.append(fig), close(fig)))
+    assert main(["plot", str(run), "--out", str(tmp_path / "out")]) == 0
+    png = tmp_path / "out" / "learning_curves.png"
+    assert str(png) in capsys.readouterr().out.split()
+    assert png.stat().st_size > 1000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    ax = figures[0].axes[-1]
+    assert "k = thousand, M = million" in ax.get_xlabel()
+    ax.figure.canvas.draw()
+    ticks = [t.get_text() for t in ax.get_xticklabels() if t.get_text()]
+    assert ticks and all(t[-1] in "kM0" and len(t) <= 5 for t in ticks), ticks
