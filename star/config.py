@@ -22,10 +22,14 @@ import dataclasses
 import json
 import math
 import re
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable
+
+try:  # Python 3.11+; on 3.10 the same parser from PyPI (a dependency there, see pyproject.toml)
+    import tomllib
+except ModuleNotFoundError:
+    import tomli as tomllib
 
 from reach.bab import RATIO_DENOMINATORS, SPLITS
 from reach.files import json_loads
