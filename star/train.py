@@ -12,6 +12,7 @@ import sys
 import time
 
 import gymnasium as gym
+from gymnasium.utils import seeding
 import numpy as np
 import torch
 
@@ -22,7 +23,7 @@ from .run import RunDir, RunDirError
 
 __all__ = ["Trainer", "evaluate", "RunFinished", "RESUME_KEYS"]
 
-# What a checkpoint must hold to be resumed (`Trainer.state_dict` and the env's RNG before reset).
+# What a checkpoint (`Trainer.state_dict()`) must hold to be resumed.
 CHECKPOINT_KEYS = frozenset({"agent", "step", "episode", "next_eval", "next_ckpt", "rows", "last_success", "wall",
                              "torch_rng", "obs", "ep_stats", "env_rng_before_reset"})
 # Config keys `--resume` may change: they change how fast or how often the run saves, not what it
@@ -140,7 +141,12 @@ class Trainer:
         self.next_eval, self.next_ckpt = cfg.run.eval_every, cfg.run.checkpoint_every
         self.rows: list[dict] = []
         self.last_success = float("nan")
-        self.wall = 0.0   # training seconds before this process (resume)
+        self.wall = 0.0   # training seconds before the current `learn` call (or this process: resume)
+        self._t0 = None   # when the current `learn` call started
+        # The env's RNG as the current episode's reset found it: reset(seed) seeds it exactly as
+        # gymnasium's seeding.np_random(seed) does, then draws the start state and task goal.
+        self.env_rng_before_reset = seeding.np_random(seed)[0].bit_generator.state
+        self.episode_start = 0  # the step at which the current episode began
         self.obs, info = self.env.reset(seed=seed)
         self.agent.reset(self.obs, info)
         self.progress = Progress(cfg.run.steps, progress)
@@ -185,15 +191,26 @@ class Trainer:
         return tr
 
     def state_dict(self) -> dict:
+        """Everything `load_state_dict` needs to continue exactly as this trainer would, taken at
+        an episode start (where `learn` checkpoints, and where it stops when the budget ends on
+        an episode boundary): the env is restored by replaying its reset, so a state taken inside
+        an episode is refused by `load_state_dict`. Tensors are this trainer's own, not copies
+        (as torch's state_dict): save or load it before training on. The torch RNG saved is the
+        process's global one, which every Trainer seeds when built: take the state first."""
         return {"env_id": self.cfg.run.env_id, "algo": self.cfg.run.algo,
                 "agent": self.agent.state_dict(), "step": self.step, "episode": self.episode,
                 "next_eval": self.next_eval, "next_ckpt": self.next_ckpt, "rows": list(self.rows),
-                "last_success": self.last_success, "wall": self.wall + time.perf_counter() - self._t0,
+                "last_success": self.last_success, "wall": self._wall(),
                 "env_rng": self.env.unwrapped.np_random.bit_generator.state, "torch_rng": torch.get_rng_state(),
                 "obs": self.obs, "task_goal": self.agent.task_goal, "ep_stats": list(self.ep_stats),
-                "refined": dict(self.refined)}
+                "refined": dict(self.refined), "env_rng_before_reset": self.env_rng_before_reset,
+                "episode_start": self.episode_start}
 
     def load_state_dict(self, s: dict) -> None:
+        if s.get("episode_start", s["step"]) != s["step"]:  # absent in older checkpoints: always at a start
+            raise ValueError(f"a state taken inside an episode (step {s['step']}, the episode began at step "
+                             f"{s['episode_start']}) cannot be restored exactly; take it at an episode start "
+                             "(a budget that is a multiple of the episode length) or resume from the checkpoint")
         self.agent.load_state_dict(s["agent"])
         self.step, self.episode = s["step"], s["episode"]
         self.next_eval, self.next_ckpt, self.rows = s["next_eval"], s["next_ckpt"], s["rows"]
@@ -201,6 +218,7 @@ class Trainer:
         torch.set_rng_state(s["torch_rng"])
         # Put the env back at the checkpointed episode start: restore its RNG as it was before
         # that reset and reset again, which redraws the same start state and task goal.
+        self.env_rng_before_reset, self.episode_start = s["env_rng_before_reset"], s["step"]
         self.env.unwrapped.np_random.bit_generator.state = s["env_rng_before_reset"]
         self.obs, info = self.env.reset()
         if not np.allclose(self.obs, s["obs"]):
@@ -217,6 +235,7 @@ class Trainer:
             try:
                 return self._learn()
             finally:
+                self.wall, self._t0 = self._wall(), None
                 if self.tb is not None:
                     self.tb.close()
                     self.tb = None
@@ -242,12 +261,13 @@ class Trainer:
                 if self.step >= self.next_eval or self.step >= cfg.run.steps:
                     self._evaluate()
                     self.next_eval += cfg.run.eval_every
-                rng_before = env.unwrapped.np_random.bit_generator.state
+                self.env_rng_before_reset = env.unwrapped.np_random.bit_generator.state
+                self.episode_start = self.step
                 self.obs, info = env.reset()
                 agent.reset(self.obs, info)
                 if self.step >= self.next_ckpt or self.step >= cfg.run.steps:
                     self.next_ckpt += cfg.run.checkpoint_every
-                    self._checkpoint(rng_before)
+                    self.run.save_checkpoint(self.state_dict())
             self.progress(self.step, self.last_success, agent.partition_size())
         if not self.rows or self.rows[-1]["step"] != self.step:
             # The budget ended inside an episode: its evaluation and artefacts are still written
@@ -258,13 +278,17 @@ class Trainer:
         self.progress.close()
         return self
 
+    def _wall(self) -> float:
+        """Training seconds so far: before this `learn` call, and in it."""
+        return self.wall + (time.perf_counter() - self._t0 if self._t0 is not None else 0.0)
+
     def _evaluate(self) -> None:
         cfg, agent = self.cfg, self.agent
         t0 = time.perf_counter()
         succ, dist, seqs = evaluate(agent, self.eval_env, cfg.run.eval_episodes, seed=10_000 + cfg.run.seed,
                                     record=cfg.run.goal_sequence_episodes)
         self.last_success = succ
-        wall = self.wall + time.perf_counter() - self._t0
+        wall = self._wall()
         tm = agent.timers
         row = {"step": self.step, "episode": self.episode, "wall_s": round(wall, 2), "success": succ,
                "eval_distance": dist, "ctrl_dist": float(np.mean(self.ep_stats[-10:])) if self.ep_stats else float("nan"),
@@ -279,11 +303,6 @@ class Trainer:
                 if k != "step":
                     self.tb.add_scalar(k, v, self.step)
             self.tb.flush()
-
-    def _checkpoint(self, env_rng_before_reset) -> None:
-        s = self.state_dict()
-        s["env_rng_before_reset"] = env_rng_before_reset
-        self.run.save_checkpoint(s)
 
 
 def _tensorboard(path):

@@ -264,3 +264,37 @@ def test_training_with_stderr_to_a_pipe_writes_no_carriage_return(tmp_path, caps
     lines = err.splitlines()
     assert 1 <= len(lines) <= wall / 10 + 2, lines
     assert lines[-1].lstrip().startswith("600/600 steps")
+
+
+# log.csv columns that are timings (differ between any two runs); the rest must be equal.
+_TIMINGS = {"wall_s", "refine_s", "forward_model_s", "commander_s", "eval_s"}
+
+
+def test_state_dict_round_trips_through_load_state_dict(tmp_path):
+    """A trainer's state_dict(), loaded into a fresh Trainer on another directory, continues as
+    the uninterrupted run: the same log rows (timings aside), parameters, buffers and Q-table.
+    Before, state_dict() lacked env_rng_before_reset (added only to checkpoint files) and
+    load_state_dict raised KeyError."""
+    full = Trainer(_cfg(steps=1000), tmp_path / "full", progress=False, tensorboard=False).learn()
+    first = Trainer(_cfg(steps=500), tmp_path / "first", progress=False, tensorboard=False).learn()
+    assert first.step == 500  # one whole episode: the state is at an episode start
+    state = first.state_dict()  # before the next Trainer, which reseeds torch's global RNG
+    second = Trainer(_cfg(steps=1000), tmp_path / "second", progress=False, tensorboard=False)
+    second.load_state_dict(state)
+    assert second.step == 500
+    second.learn()
+    strip = lambda rows: [{k: v for k, v in r.items() if k not in _TIMINGS} for r in rows]  # noqa: E731
+    assert strip(second.rows) == strip(full.rows) and len(full.rows) == 2
+    for a, b in ((full.agent.controller.td3, second.agent.controller.td3), (full.agent.tutor.td3, second.agent.tutor.td3)):
+        for k, v in a.actor.state_dict().items():
+            assert torch.equal(v, b.actor.state_dict()[k]), k
+        assert a.buffer.size == b.buffer.size and all(torch.equal(a.buffer.data[k][: a.buffer.size],
+                                                                  b.buffer.data[k][: b.buffer.size]) for k in a.buffer.data)
+    assert np.array_equal(full.agent.commander.q, second.agent.commander.q)
+
+
+def test_a_state_taken_inside_an_episode_is_refused_with_why(tmp_path):
+    tr = Trainer(_cfg(steps=600), tmp_path / "a", progress=False, tensorboard=False).learn()  # episodes are 500 steps
+    fresh = Trainer(_cfg(steps=1000), tmp_path / "b", progress=False, tensorboard=False)
+    with pytest.raises(ValueError, match="inside an episode .*step 600.* began at step 500"):
+        fresh.load_state_dict(tr.state_dict())
