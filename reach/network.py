@@ -297,7 +297,8 @@ class Network:
                 f"{path}: refused to load: the file holds objects other than plain tensors "
                 f"(a pickle that would run code on load?): {first[:200]}"
             ) from None
-        except (RuntimeError, EOFError, OSError, zipfile.BadZipFile, ValueError, AttributeError) as e:
+        except Exception as e:  # a truncated or flipped file fails anywhere in torch's reader (IndexError,
+            # AssertionError, ...); weights_only: nothing in it was run
             raise NetworkFormatError(f"{path}: not a readable torch file ({type(e).__name__}: {str(e)[:200]})") from None
         if not isinstance(obj, dict) or obj.get("format") != FORMAT:
             raise NetworkFormatError(
