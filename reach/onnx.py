@@ -33,6 +33,7 @@ from .network import Affine, Network, NetworkFormatError
 __all__ = ["OnnxImportError", "load_onnx", "onnx_input_shape"]
 
 _SHAPE_ONLY = {"Flatten", "Reshape", "Identity", "Squeeze", "Unsqueeze", "Dropout"}
+_FLOAT_TYPES = {1, 10, 11, 16}  # TensorProto FLOAT, FLOAT16, DOUBLE, BFLOAT16
 
 
 class OnnxImportError(NetworkFormatError):
@@ -117,12 +118,20 @@ def _vector(c: np.ndarray, n: int, node, path: Path) -> np.ndarray:
     )
 
 
+def _array(t, what: str, path: Path) -> np.ndarray:
+    """A TensorProto's values; a corrupt one (undefined type, data not fitting its dims) is an error."""
+    _, numpy_helper = _onnx()
+    try:
+        return numpy_helper.to_array(t)
+    except (ValueError, TypeError, KeyError) as e:
+        raise OnnxImportError(f"{path}: {what} is not a readable tensor ({str(e)[:200]})") from None
+
+
 def _fold(node, args: list[np.ndarray], path: Path) -> list[np.ndarray]:
     """Evaluate a node whose inputs are all constants."""
     op = node.op_type
     a = args
     if op == "Constant":
-        _, numpy_helper = _onnx()
         t = _attr(node, "value")
         if t is None:
             for key in ("value_float", "value_floats", "value_int", "value_ints"):
@@ -130,7 +139,7 @@ def _fold(node, args: list[np.ndarray], path: Path) -> list[np.ndarray]:
                 if v is not None:
                     return [np.asarray(v)]
             raise OnnxImportError(f"{path}: node '{node.name}' (Constant): unsupported constant attribute")
-        return [numpy_helper.to_array(t)]
+        return [_array(t, f"node '{node.name}' (Constant)", path)]
     if op in ("Identity", "Dropout"):
         return [a[0]]
     if op == "Add":
@@ -177,14 +186,27 @@ def load_onnx(path: str | os.PathLike) -> Network:
     supported ops). The result computes the same function as the graph in exact arithmetic."""
     # numpy's overflow / invalid-cast warnings on a corrupt file's constants would print before
     # the one error that matters: non-finite weights are refused once, after folding
+    path = Path(path)
     with np.errstate(all="ignore"):
-        return _load_onnx(Path(path))
+        try:
+            return _load_onnx(path)
+        except OnnxImportError:
+            raise
+        except (ValueError, TypeError, IndexError, KeyError) as e:
+            # a graph whose parts contradict each other (a node missing an operand, an attribute
+            # of the wrong type): the file is malformed, whichever check it slipped past
+            raise OnnxImportError(f"{path}: malformed ONNX graph ({type(e).__name__}: {str(e)[:200]})") from None
 
 
 def _load_onnx(path: Path) -> Network:
     model = _load_model(path)
-    _, numpy_helper = _onnx()
     inp = _graph_input(model, path)
+    onnx, _ = _onnx()
+    elem = inp.type.tensor_type.elem_type
+    if elem not in _FLOAT_TYPES:
+        name = onnx.TensorProto.DataType.Name(elem) if elem in onnx.TensorProto.DataType.values() else str(elem)
+        raise OnnxImportError(f"{path}: input '{inp.name}' has element type {name}; a network over real "
+                              "inputs needs FLOAT, DOUBLE, FLOAT16 or BFLOAT16")
     dims = [d.dim_value for d in inp.type.tensor_type.shape.dim]
     feature_dims = [d for d in dims[1:]] if len(dims) > 1 else dims
     if not dims or any(d <= 0 for d in feature_dims):
@@ -193,7 +215,7 @@ def _load_onnx(path: Path) -> Network:
 
     consts: dict[str, np.ndarray] = {}
     for t in model.graph.initializer:
-        a = numpy_helper.to_array(t)
+        a = _array(t, f"initializer '{t.name}'", path)
         consts[t.name] = a.astype(np.float64) if a.dtype.kind == "f" else a
     values: dict[str, _Affine] = {inp.name: _Affine(np.eye(n_in), np.zeros(n_in))}
     layers: list[Affine] = []
@@ -212,7 +234,10 @@ def _load_onnx(path: Path) -> Network:
             missing = [x for x in ins if x and x not in consts]
             if missing:
                 raise OnnxImportError(f"{where(node)}: input {missing[0]!r} is produced by no earlier node")
-            outs = _fold(node, [consts[x] for x in ins if x], path)
+            try:
+                outs = _fold(node, [consts[x] for x in ins if x], path)
+            except (ValueError, TypeError, IndexError) as e:  # numpy on constants whose shapes do not fit
+                raise OnnxImportError(f"{where(node)}: cannot evaluate on its constants ({str(e)[:200]})") from None
             for name, v in zip(node.output, outs):
                 consts[name] = v
             continue
