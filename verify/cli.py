@@ -507,7 +507,14 @@ def decide_vnnlib(model: str, prop: str, timeout: float | None, domain: str, max
     LinearProperty = getattr(reach, "LinearProperty", None)
     if check is None or LinearProperty is None:
         return "unknown", None, None, {"note": "reach.check / reach.LinearProperty are not available"}
-    session = _ort_session(model)
+    try:
+        session = _ort_session(model)
+    except ImportError:
+        raise
+    except Exception as e:  # onnxruntime's own error types (InvalidGraph, Fail, ...): the file, not a bug here
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise InputError(f"{model}: onnxruntime cannot load the model, so no counterexample could be "
+                         f"checked ({first[:200]})") from None
     shape = net.meta.get("input_shape") or [1, net.input_dim]
     info = {"cases": len(spec.cases), "holds": 0, "leaves": 0, "domain_boxes": 0, "unconfirmed": 0,
             "load_s": round(time.perf_counter() - t0, 3), "decided_by": []}
