@@ -205,16 +205,18 @@ def cmd_eval(a) -> int:
     import envs  # noqa: F401
     from .algos import make_agent
     from .run import RunDir, RunDirError
-    from .train import evaluate
+    from .train import evaluate, load_agent, read_checkpoint
+    if a.episodes < 1:
+        raise _Fail(f"--episodes: expected a whole number >= 1, got {a.episodes}", 2)
     run = RunDir(a.run)
     try:
         cfg = run.read_config()
-        state = run.load_checkpoint()
+        state = read_checkpoint(run, cfg)
+        env = gym.make(cfg.run.env_id, goal_mode="eval")
+        agent = make_agent(cfg.run.algo, cfg, env)
+        load_agent(run, agent, state)
     except RunDirError as e:
         raise _Fail(str(e), 3) from None
-    env = gym.make(cfg.run.env_id, goal_mode="eval")
-    agent = make_agent(cfg.run.algo, cfg, env)
-    agent.load_state_dict(state["agent"])
     succ, dist, _ = evaluate(agent, env, a.episodes, seed=20_000 + cfg.run.seed)
     print(json.dumps({"run": str(run.path), "env": cfg.run.env_id, "algo": cfg.run.algo, "step": state["step"],
                       "episodes": a.episodes, "success": succ, "mean_final_distance": round(dist, 3)}))

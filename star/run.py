@@ -255,8 +255,14 @@ class RunDir:
         if not p.exists():
             raise RunDirError(f"{self.path}: no config.json; is this a run directory?")
         try:
-            return Config.from_dict(json_loads(p.read_text(encoding="utf-8"))["config"])
-        except (KeyError, TypeError, ValueError) as e:  # JSONDecodeError and ConfigError are ValueErrors
+            d = json_loads(p.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, ValueError) as e:  # JSONDecodeError is a ValueError
+            raise RunDirError(f"{p}: unreadable config ({e})") from None
+        if not isinstance(d, dict) or not isinstance(d.get("config"), dict):
+            raise RunDirError(f"{p}: unreadable config (expected an object with a 'config' object, as star writes it)")
+        try:
+            return Config.from_dict(d["config"])
+        except (KeyError, TypeError, ValueError) as e:  # ConfigError is a ValueError
             raise RunDirError(f"{p}: unreadable config ({e})") from None
 
     def save_checkpoint(self, state: dict) -> None:

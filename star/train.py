@@ -20,7 +20,7 @@ from .algos import make_agent
 from .config import Config, ConfigError
 from .run import RunDir, RunDirError
 
-__all__ = ["Trainer", "evaluate", "RunFinished", "RESUME_KEYS"]
+__all__ = ["Trainer", "evaluate", "read_checkpoint", "load_agent", "RunFinished", "RESUME_KEYS"]
 
 # What a checkpoint must hold to be resumed (`Trainer.state_dict` and the env's RNG before reset).
 CHECKPOINT_KEYS = frozenset({"agent", "step", "episode", "next_eval", "next_ckpt", "rows", "last_success", "wall",
@@ -28,6 +28,38 @@ CHECKPOINT_KEYS = frozenset({"agent", "step", "episode", "next_eval", "next_ckpt
 # Config keys `--resume` may change: they change how fast or how often the run saves, not what it
 # computes. Every other key is the run's own (its seed, env, algorithm, hyperparameters).
 RESUME_KEYS = frozenset({"run.steps", "run.threads", "run.checkpoint_every"})
+
+
+def read_checkpoint(run: RunDir, cfg: Config) -> dict:
+    """The run's checkpoint, checked to be one of this run's (`cfg`'s env and algorithm) and
+    complete, its counters whole numbers: RunDirError naming the file otherwise."""
+    state = run.load_checkpoint()
+    ck = run / "checkpoint.pt"
+    missing = sorted(CHECKPOINT_KEYS - set(state)) if isinstance(state, dict) else ["all"]
+    if missing:
+        raise RunDirError(f"{ck}: not a complete checkpoint (missing {', '.join(missing)}); it cannot be read")
+    made_by = (state.get("env_id", cfg.run.env_id), state.get("algo", cfg.run.algo))  # absent: older ones
+    if made_by != (cfg.run.env_id, cfg.run.algo):
+        raise RunDirError(f"{ck}: a checkpoint of {made_by[0]} / {made_by[1]}, but {run / 'config.json'} is a "
+                          f"{cfg.run.env_id} / {cfg.run.algo} run; it cannot be read as this run's")
+    for key in ("step", "episode", "next_eval", "next_ckpt"):
+        v = state[key]
+        if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+            raise RunDirError(f"{ck}: {key} is {str(v)[:40]!r}, expected a whole number >= 0 (a corrupt checkpoint)")
+    if not isinstance(state["agent"], dict):
+        raise RunDirError(f"{ck}: the agent's state is a {type(state['agent']).__name__}, expected a dict "
+                          "(a corrupt checkpoint)")
+    return state
+
+
+def load_agent(run: RunDir, agent, state: dict) -> None:
+    """agent.load_state_dict(state["agent"]), a mismatch (another config's sizes, a corrupt
+    tensor) reported as RunDirError naming the checkpoint."""
+    try:
+        agent.load_state_dict(state["agent"])
+    except (KeyError, IndexError, TypeError, ValueError, RuntimeError, AttributeError) as e:
+        why = str(e).splitlines()[0][:160] if str(e) else type(e).__name__
+        raise RunDirError(f"{run / 'checkpoint.pt'}: does not fit the agent of {run / 'config.json'} ({why})") from None
 
 
 class RunFinished(RunDirError):
@@ -128,15 +160,8 @@ class Trainer:
         checkpoint is not one of this run's, RunFinished if it is at or beyond `steps` already."""
         run = out if isinstance(out, RunDir) else RunDir(out)
         cfg = run.read_config()
-        state = run.load_checkpoint()
+        state = read_checkpoint(run, cfg)
         ck = run / "checkpoint.pt"
-        missing = sorted(CHECKPOINT_KEYS - set(state)) if isinstance(state, dict) else ["all"]
-        if missing:
-            raise RunDirError(f"{ck}: not a complete checkpoint (missing {', '.join(missing)}); it cannot be resumed")
-        made_by = (state.get("env_id", cfg.run.env_id), state.get("algo", cfg.run.algo))  # absent: older ones
-        if made_by != (cfg.run.env_id, cfg.run.algo):
-            raise RunDirError(f"{ck}: a checkpoint of {made_by[0]} / {made_by[1]}, but {run / 'config.json'} is a "
-                              f"{cfg.run.env_id} / {cfg.run.algo} run; it cannot be resumed here")
         bad = sorted(set(overrides or {}) - RESUME_KEYS)
         if bad:
             raise ConfigError(f"{', '.join(bad)} cannot change on --resume (only {', '.join(sorted(RESUME_KEYS))} "
