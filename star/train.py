@@ -8,8 +8,10 @@ the counters, and the run continues exactly as if it had not been interrupted.
 from __future__ import annotations
 
 import math
+import numbers
 import sys
 import time
+from collections import deque
 
 import gymnasium as gym
 import numpy as np
@@ -52,9 +54,45 @@ def read_checkpoint(run: RunDir, cfg: Config) -> dict:
     return state
 
 
+def _kind(v) -> str | None:
+    """What a checkpoint value is, as far as loading it can go wrong (None: anything fits)."""
+    if v is None:
+        return None
+    if isinstance(v, (bool, np.bool_)):
+        return "a boolean"
+    if isinstance(v, numbers.Number):
+        return "a number"
+    if isinstance(v, (list, tuple, deque)):
+        return "a list"
+    for t, name in ((str, "a string"), (dict, "a dict"), (torch.Tensor, "a tensor"), (np.ndarray, "an array")):
+        if isinstance(v, t):
+            return name
+    return type(v).__name__
+
+
+def kind_mismatch(expected, got, where: str = "") -> str | None:
+    """The first key path where `got` (a loaded checkpoint) holds another kind of value than
+    `expected` (the state of a freshly built object) holds there, described; None if none.
+    Keys of one only are not compared (older checkpoints lack some); lists are not entered
+    (their lengths change over a run)."""
+    stack = [(expected, got, where)]
+    while stack:
+        e, g, at = stack.pop()
+        ke, kg = _kind(e), _kind(g)
+        if ke is not None and kg is not None and ke != kg:
+            return f"{at or 'the state'} is {kg}, expected {ke}"
+        if isinstance(e, dict) and isinstance(g, dict):
+            stack.extend((e[k], g[k], f"{at}.{k}" if at and isinstance(k, str) else
+                          k if isinstance(k, str) else f"{at}[{k!r}]") for k in e if k in g)
+    return None
+
+
 def load_agent(run: RunDir, agent, state: dict) -> None:
-    """agent.load_state_dict(state["agent"]), a mismatch (another config's sizes, a corrupt
-    tensor) reported as RunDirError naming the checkpoint."""
+    """agent.load_state_dict(state["agent"]), a mismatch (another config's sizes, a value of
+    another kind than the agent saves there) reported as RunDirError naming the checkpoint."""
+    bad = kind_mismatch(agent.state_dict(), state["agent"], "agent")
+    if bad:
+        raise RunDirError(f"{run / 'checkpoint.pt'}: {bad} (a corrupt checkpoint)")
     try:
         agent.load_state_dict(state["agent"])
     except (KeyError, IndexError, TypeError, ValueError, RuntimeError, AttributeError) as e:
@@ -145,6 +183,7 @@ class Trainer:
         self.rows: list[dict] = []
         self.last_success = float("nan")
         self.wall = 0.0   # training seconds before this process (resume)
+        self._t0 = time.perf_counter()  # when this process's training began (learn sets it again)
         self.obs, info = self.env.reset(seed=seed)
         self.agent.reset(self.obs, info)
         self.progress = Progress(cfg.run.steps, progress)
@@ -173,6 +212,9 @@ class Trainer:
         if state["step"] >= cfg.run.steps:
             raise RunFinished(run.path, state["step"], cfg.run.steps)
         tr = cls(cfg, run, progress)
+        bad = kind_mismatch(tr.state_dict(), state)
+        if bad:
+            raise RunDirError(f"{ck}: {bad} (a corrupt checkpoint); it cannot be resumed")
         try:
             tr.load_state_dict(state)
         except (KeyError, IndexError, TypeError, ValueError, RuntimeError) as e:
