@@ -35,16 +35,23 @@ def fuzz_settings(n: int):
 
 
 # ------------------------------------------------------------------------------------ bytes
+class Blob(bytes):
+    """Bytes that a failure report shows by length and head (a checkpoint is megabytes)."""
+
+    def __repr__(self) -> str:
+        return f"Blob({len(self)} bytes: {bytes(self[:48])!r}...)" if len(self) > 4096 else bytes.__repr__(self)
+
+
 def byte_corruptions(data: bytes) -> st.SearchStrategy[bytes]:
     """`data` truncated, or with 1 to 8 bytes flipped (xor with a non-zero byte)."""
     n = len(data)
-    truncated = st.integers(0, n - 1).map(lambda k: data[:k])
+    truncated = st.integers(0, n - 1).map(lambda k: Blob(data[:k]))
 
     def flip(edits):
         b = bytearray(data)
         for i, x in edits:
             b[i] ^= x
-        return bytes(b)
+        return Blob(b)
 
     flipped = st.lists(st.tuples(st.integers(0, n - 1), st.integers(1, 255)), min_size=1, max_size=8).map(flip)
     return st.one_of(truncated, flipped)
@@ -225,6 +232,6 @@ def torch_tree_corruptions(obj) -> st.SearchStrategy[bytes]:
     def save(tree):
         buf = io.BytesIO()
         torch.save(plain(tree), buf)
-        return buf.getvalue()
+        return Blob(buf.getvalue())
 
     return tree_corruptions(obj).map(save)

@@ -138,6 +138,9 @@ FOUND = [  # each escaped `star eval` (and the first three `star train --resume`
     (_edit_checkpoint(lambda s: s.update(agent="x")), "checkpoint.pt: the agent's state is a str"),
     (_edit_checkpoint(lambda s: s.pop("agent")), "checkpoint.pt: not a complete checkpoint (missing agent)"),
     (_edit_checkpoint(lambda s: s.update(agent={})), "checkpoint.pt: does not fit the agent of"),
+    # the long profile's find: loaded unchecked, evaluation then failed on total_steps += 1
+    (_edit_checkpoint(lambda s: s["agent"].update(total_steps="x")),
+     "checkpoint.pt: agent.total_steps is a string, expected a number"),
     (_edit_config(lambda d: d["config"]["controller"].update(hidden=[16, 16])), "checkpoint.pt: does not fit the agent"),
     (_edit_config(lambda d: d["config"]["run"].update(env_id="AntMaze-v0")), "a checkpoint of PointMaze-v0 / star"),
     (_edit_config(lambda d: d.update(config=[1])), "config.json: unreadable config (expected an object"),
@@ -168,3 +171,15 @@ def test_star_resume_of_a_corrupt_checkpoint_is_one_line_exit_3(finished_run, tm
 def test_star_eval_of_no_episodes_is_a_usage_error(finished_run, capsys, episodes):  # noqa: F811
     assert main(["eval", str(finished_run), "--episodes", episodes]) == 2  # was: success NaN, a numpy warning
     assert f"--episodes: expected a whole number >= 1, got {episodes}" in capsys.readouterr().err
+
+
+def test_star_resume_of_an_agent_state_holding_a_value_of_another_kind_is_one_line_exit_3(finished_run, tmp_path,  # noqa: F811
+                                                                                           capsys):
+    run = tmp_path / "run"
+    shutil.copytree(finished_run, run)
+    _edit_checkpoint(lambda s: s["agent"]["controller"].update(total_updates=[1]))(run)
+    with mock.patch.object(Trainer, "learn", _refuse):  # --steps 1000: were it accepted, training would start
+        assert main(["train", "--resume", str(run), "--steps", "1000", "--no-progress"]) == 3
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert "checkpoint.pt: agent.controller.total_updates is a list, expected a number" in err, err
