@@ -8,8 +8,10 @@ the counters, and the run continues exactly as if it had not been interrupted.
 from __future__ import annotations
 
 import math
+import numbers
 import sys
 import time
+from collections import deque
 
 import gymnasium as gym
 from gymnasium.utils import seeding
@@ -21,7 +23,7 @@ from .algos import make_agent
 from .config import Config, ConfigError
 from .run import RunDir, RunDirError
 
-__all__ = ["Trainer", "evaluate", "RunFinished", "RESUME_KEYS"]
+__all__ = ["Trainer", "evaluate", "read_checkpoint", "load_agent", "RunFinished", "RESUME_KEYS"]
 
 # What a checkpoint (`Trainer.state_dict()`) must hold to be resumed.
 CHECKPOINT_KEYS = frozenset({"agent", "step", "episode", "next_eval", "next_ckpt", "rows", "last_success", "wall",
@@ -29,6 +31,74 @@ CHECKPOINT_KEYS = frozenset({"agent", "step", "episode", "next_eval", "next_ckpt
 # Config keys `--resume` may change: they change how fast or how often the run saves, not what it
 # computes. Every other key is the run's own (its seed, env, algorithm, hyperparameters).
 RESUME_KEYS = frozenset({"run.steps", "run.threads", "run.checkpoint_every"})
+
+
+def read_checkpoint(run: RunDir, cfg: Config) -> dict:
+    """The run's checkpoint, checked to be one of this run's (`cfg`'s env and algorithm) and
+    complete, its counters whole numbers: RunDirError naming the file otherwise."""
+    state = run.load_checkpoint()
+    ck = run / "checkpoint.pt"
+    missing = sorted(CHECKPOINT_KEYS - set(state)) if isinstance(state, dict) else ["all"]
+    if missing:
+        raise RunDirError(f"{ck}: not a complete checkpoint (missing {', '.join(missing)}); it cannot be read")
+    made_by = (state.get("env_id", cfg.run.env_id), state.get("algo", cfg.run.algo))  # absent: older ones
+    if made_by != (cfg.run.env_id, cfg.run.algo):
+        raise RunDirError(f"{ck}: a checkpoint of {made_by[0]} / {made_by[1]}, but {run / 'config.json'} is a "
+                          f"{cfg.run.env_id} / {cfg.run.algo} run; it cannot be read as this run's")
+    for key in ("step", "episode", "next_eval", "next_ckpt"):
+        v = state[key]
+        if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+            raise RunDirError(f"{ck}: {key} is {str(v)[:40]!r}, expected a whole number >= 0 (a corrupt checkpoint)")
+    if not isinstance(state["agent"], dict):
+        raise RunDirError(f"{ck}: the agent's state is a {type(state['agent']).__name__}, expected a dict "
+                          "(a corrupt checkpoint)")
+    return state
+
+
+def _kind(v) -> str | None:
+    """What a checkpoint value is, as far as loading it can go wrong (None: anything fits)."""
+    if v is None:
+        return None
+    if isinstance(v, (bool, np.bool_)):
+        return "a boolean"
+    if isinstance(v, numbers.Number):
+        return "a number"
+    if isinstance(v, (list, tuple, deque)):
+        return "a list"
+    for t, name in ((str, "a string"), (dict, "a dict"), (torch.Tensor, "a tensor"), (np.ndarray, "an array")):
+        if isinstance(v, t):
+            return name
+    return type(v).__name__
+
+
+def kind_mismatch(expected, got, where: str = "") -> str | None:
+    """The first key path where `got` (a loaded checkpoint) holds another kind of value than
+    `expected` (the state of a freshly built object) holds there, described; None if none.
+    Keys of one only are not compared (older checkpoints lack some); lists are not entered
+    (their lengths change over a run)."""
+    stack = [(expected, got, where)]
+    while stack:
+        e, g, at = stack.pop()
+        ke, kg = _kind(e), _kind(g)
+        if ke is not None and kg is not None and ke != kg:
+            return f"{at or 'the state'} is {kg}, expected {ke}"
+        if isinstance(e, dict) and isinstance(g, dict):
+            stack.extend((e[k], g[k], f"{at}.{k}" if at and isinstance(k, str) else
+                          k if isinstance(k, str) else f"{at}[{k!r}]") for k in e if k in g)
+    return None
+
+
+def load_agent(run: RunDir, agent, state: dict) -> None:
+    """agent.load_state_dict(state["agent"]), a mismatch (another config's sizes, a value of
+    another kind than the agent saves there) reported as RunDirError naming the checkpoint."""
+    bad = kind_mismatch(agent.state_dict(), state["agent"], "agent")
+    if bad:
+        raise RunDirError(f"{run / 'checkpoint.pt'}: {bad} (a corrupt checkpoint)")
+    try:
+        agent.load_state_dict(state["agent"])
+    except (KeyError, IndexError, TypeError, ValueError, RuntimeError, AttributeError) as e:
+        why = str(e).splitlines()[0][:160] if str(e) else type(e).__name__
+        raise RunDirError(f"{run / 'checkpoint.pt'}: does not fit the agent of {run / 'config.json'} ({why})") from None
 
 
 class RunFinished(RunDirError):
@@ -162,15 +232,8 @@ class Trainer:
         checkpoint is not one of this run's, RunFinished if it is at or beyond `steps` already."""
         run = out if isinstance(out, RunDir) else RunDir(out)
         cfg = run.read_config()
-        state = run.load_checkpoint()
+        state = read_checkpoint(run, cfg)
         ck = run / "checkpoint.pt"
-        missing = sorted(CHECKPOINT_KEYS - set(state)) if isinstance(state, dict) else ["all"]
-        if missing:
-            raise RunDirError(f"{ck}: not a complete checkpoint (missing {', '.join(missing)}); it cannot be resumed")
-        made_by = (state.get("env_id", cfg.run.env_id), state.get("algo", cfg.run.algo))  # absent: older ones
-        if made_by != (cfg.run.env_id, cfg.run.algo):
-            raise RunDirError(f"{ck}: a checkpoint of {made_by[0]} / {made_by[1]}, but {run / 'config.json'} is a "
-                              f"{cfg.run.env_id} / {cfg.run.algo} run; it cannot be resumed here")
         bad = sorted(set(overrides or {}) - RESUME_KEYS)
         if bad:
             raise ConfigError(f"{', '.join(bad)} cannot change on --resume (only {', '.join(sorted(RESUME_KEYS))} "
@@ -182,6 +245,9 @@ class Trainer:
         if state["step"] >= cfg.run.steps:
             raise RunFinished(run.path, state["step"], cfg.run.steps)
         tr = cls(cfg, run, progress)
+        bad = kind_mismatch(tr.state_dict(), state)
+        if bad:
+            raise RunDirError(f"{ck}: {bad} (a corrupt checkpoint); it cannot be resumed")
         try:
             tr.load_state_dict(state)
         except (KeyError, IndexError, TypeError, ValueError, RuntimeError) as e:
