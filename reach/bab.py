@@ -14,7 +14,12 @@ interval bound of |d output / d x_i| times the width, summed over the property's
 (bound improvement: each candidate dimension is split and both halves are bounded with the
 interval domain in one batched call; the dimension whose worse half is best wins).
 
-Leaves are always split at the midpoint, so the leaves are an exact partition of the input box
+`split="relu"` branches on ReLU phases instead (reach.relu_bab: subdomains are the input box
+plus split constraints, DeepPoly with the constraints, BaBSR's intercept score); `split="input"`
+is "smear"; `split="auto"` (the default of `verify vnnlib`) chooses input splitting for up to
+`AUTO_INPUT_DIMS` splittable inputs and ReLU splitting above (with the deeppoly domain only).
+
+Input leaves are always split at the midpoint, so the leaves are an exact partition of the input box
 (disjoint up to shared faces; volumes add up).
 
 Nothing here catches exceptions: an error inside the search propagates to the caller, it is
@@ -34,10 +39,15 @@ from .box import Box
 from .domains import get_domain
 from .network import Network
 from .property import LinearProperty
+from .relu_bab import check_relu, hidden_widths
 
-__all__ = ["check", "CheckResult", "split_by_ratio", "RatioResult", "SPLITS", "RATIO_DENOMINATORS"]
+__all__ = ["check", "CheckResult", "split_by_ratio", "RatioResult", "SPLITS", "CHECK_SPLITS", "AUTO_INPUT_DIMS",
+           "RATIO_DENOMINATORS"]
 
-SPLITS = ("longest", "smear", "sb")
+SPLITS = ("longest", "smear", "sb")  # input-splitting heuristics
+CHECK_SPLITS = SPLITS + ("input", "relu", "auto")  # what check(split=) accepts: "input" is "smear"
+AUTO_INPUT_DIMS = 10  # split="auto": input splitting up to this many splittable inputs, ReLU splitting above
+_FRONTIER_BYTES = 1 << 28  # default max_frontier: open leaves holding at most this much (256 MB)
 RATIO_DENOMINATORS = ("reached", "goal")  # split_by_ratio's tau1 test: over V(R) or over V(T)
 
 
@@ -247,16 +257,24 @@ class _Falsifier:
 
 # ---------------------------------------------------------------------------- check
 def check(network: Network, input_box: Box, target: Box | LinearProperty, domain: str = "deeppoly", *,
-          split: str = "smear", max_leaves: int = 4096, timeout: float | None = None, batch_size: int = 1024,
+          split: str = "smear", max_leaves: int = 4096, timeout: float | None = None, batch_size: int | None = None,
           split_dims: Sequence[int] | None = None, attack_samples: int = 64, seed: int = 0,
-          **domain_options) -> CheckResult:
+          max_frontier: int | None = None, **domain_options) -> CheckResult:
     """Decide whether every output of `network` on `input_box` lies in `target` (a Box: the
     outputs must stay inside it; or a LinearProperty: no output may enter its unsafe set).
 
     "holds" is returned only when the sound domain (sound=True) proves every leaf; "violated"
     only with a counterexample that is inside the input box and unsafe when the network runs in
     float64 *and* in float32; otherwise "unknown" once `max_leaves` leaves or `timeout` seconds
-    are spent. Deterministic for a given `seed` (the timeout aside)."""
+    are spent, or the open frontier would pass `max_frontier` leaves (default: what fits in
+    256 MB). Deterministic for a given `seed` (the timeout aside).
+
+    `split`: an input-splitting heuristic (SPLITS; "input" is "smear"), "relu" (branch on ReLU
+    phases, deeppoly only: reach.relu_bab; `leaves` is then the input box alone, with the
+    verdict, and `stats` counts the subdomains), or "auto" (input splitting for up to
+    AUTO_INPUT_DIMS splittable inputs or a domain other than deeppoly, else ReLU splitting).
+    `batch_size`: leaves per domain call (default 1024 for input splitting; for ReLU splitting,
+    what keeps DeepPoly's buffers under 256 MB)."""
     t0 = time.perf_counter()
     if not isinstance(network, Network):
         raise TypeError(f"check: network must be a reach.Network, got {type(network).__name__}")
@@ -270,15 +288,35 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
             raise ValueError(f"check: the property is over {prop.n_out} outputs but the network has {network.output_dim}")
     else:
         raise TypeError(f"check: target must be a reach.Box or a LinearProperty, got {type(target).__name__}")
-    if split not in SPLITS:
-        raise ValueError(f"check: unknown split heuristic {split!r}; choose one of {', '.join(SPLITS)}")
-    if max_leaves < 1 or batch_size < 1:
-        raise ValueError(f"check: max_leaves and batch_size must be >= 1, got {max_leaves} and {batch_size}")
-    dom = get_domain(domain, sound=True, dtype=torch.float64, **domain_options)
-    spec = network.with_spec(prop.C)  # bound the property's rows directly (tighter than y, then C y)
+    if split not in CHECK_SPLITS:
+        raise ValueError(f"check: unknown split heuristic {split!r}; choose one of {', '.join(CHECK_SPLITS)}")
+    if max_leaves < 1 or (batch_size is not None and batch_size < 1) or (max_frontier is not None and max_frontier < 2):
+        raise ValueError(f"check: max_leaves and batch_size must be >= 1 and max_frontier >= 2, got {max_leaves}, "
+                         f"{batch_size} and {max_frontier}")
     mask = _split_mask(input_box, split_dims)
+    if split == "auto":
+        relu_ok = domain == "deeppoly" and sum(hidden_widths(network)) > 0
+        split = "relu" if relu_ok and int(mask.sum()) > AUTO_INPUT_DIMS else "smear"
+    elif split == "input":
+        split = "smear"
     gen = torch.Generator().manual_seed(seed)
     falsifier = _Falsifier(network, prop, input_box, attack_samples, gen)
+    if split == "relu":
+        if domain != "deeppoly":
+            raise ValueError(f"check: split='relu' needs domain='deeppoly' (its bounds carry the split constraints), "
+                             f"got {domain!r}")
+        verdict, cex, cex_out, stats = check_relu(network, input_box, prop, falsifier, max_leaves=max_leaves,
+                                                  max_frontier=max_frontier, timeout=timeout, batch_size=batch_size,
+                                                  t0=t0, **domain_options)
+        stats["split"] = "relu"
+        stats["seconds"] = time.perf_counter() - t0
+        whole = Box(input_box.lower.unsqueeze(0), input_box.upper.unsqueeze(0), _check=False)
+        return CheckResult(verdict, cex, cex_out, whole, [verdict], stats)
+    batch_size = 1024 if batch_size is None else batch_size
+    if max_frontier is None:
+        max_frontier = max(2, _FRONTIER_BYTES // (16 * network.input_dim))  # lower and upper in float64
+    dom = get_domain(domain, sound=True, dtype=torch.float64, **domain_options)
+    spec = network.with_spec(prop.C)  # bound the property's rows directly (tighter than y, then C y)
     d = prop.d
 
     def objective(lower, upper):  # "sb": the worst polytope's best separating row, > 0 is proved
@@ -290,7 +328,7 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
 
     open_lo, open_hi = input_box.lower.unsqueeze(0), input_box.upper.unsqueeze(0)
     done_lo, done_hi, done_v = [], [], []
-    stats = {"rounds": 0, "domain_calls": 0, "domain_boxes": 0, "attack_points": 0, "splits": 0}
+    stats = {"rounds": 0, "domain_calls": 0, "domain_boxes": 0, "attack_points": 0, "splits": 0, "split": split}
     verdict, cex, cex_out = None, None, None
 
     while open_lo.shape[0]:
@@ -326,8 +364,13 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
             total = sum(t.shape[0] for t in done_lo) + rest_lo.shape[0] + lo_t.shape[0]
             can = bool(mask.any())
             room = max(0, min(lo_t.shape[0], max_leaves - total)) if can else 0
+            by_frontier = max(0, (max_frontier - rest_lo.shape[0]) // 2)  # each split leaf opens two
             if room < lo_t.shape[0]:
                 stats["stopped"] = "max_leaves" if can else "nothing to split"
+            if by_frontier < room:
+                room = by_frontier
+                stats["stopped"] = "max_frontier"
+            if room < lo_t.shape[0]:
                 done_lo.append(lo_t[room:])
                 done_hi.append(hi_t[room:])
                 done_v += ["unknown"] * (lo_t.shape[0] - room)

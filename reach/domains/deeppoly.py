@@ -153,8 +153,11 @@ class DeepPoly(Domain):
         return rel * mag + self.err.compute_abs(n) * 2
 
     # ------------------------------------------------------------------ the chain
-    def _backsubstitute(self, params, k, rows, state, keep_linear=False, scaled=True):
+    def _backsubstitute(self, params, k, rows, state, keep_linear=False, scaled=True, scores=None):
         """Upper bounds of the stacked rows [z_k[rows]; -z_k[rows]], (B, 2R), best over stages.
+        `scores`, a list, receives per layer i (from k-1 down) what the upper lines' intercepts
+        cost the lower bounds of the rows, summed over rows: sum_r [lam_{R+r}]_+ tu_i, (B, n_i),
+        or None for a layer without ReLU (BaBSR's intercept score, reach.relu_bab).
         `scaled`: concretise with the pre-scaled stage vectors (_mv_stage); should any bound
         come out non-finite, the chain is recomputed without them, so that an overflow of the
         scaled products can never show."""
@@ -203,6 +206,8 @@ class DeepPoly(Domain):
             if q.relu:
                 su, tu, sl = state["relax"][i]
                 d = state["x"][i][0]
+                if scores is not None:  # P's rows R.. are the negated rows: their upper = -lower bound
+                    scores.append((P.narrow(-2, R2 // 2, R2 // 2) * tu.unsqueeze(1)).sum(dim=-2))
                 if ws is None:
                     M = lam * sl.unsqueeze(1)
                     mj = None
@@ -212,6 +217,8 @@ class DeepPoly(Domain):
                 M.addcmul_(P, d.unsqueeze(1))
             else:
                 M, mj = lam, li
+                if scores is not None:
+                    scores.append(None)
             if M.dim() == 2 or ws is None:
                 lam, li = torch.matmul(M, q.W), None  # (B, 2R, n_i)
             else:
@@ -231,7 +238,9 @@ class DeepPoly(Domain):
             c2 = c2 * inv
         best = self._keep_best(best, c1, c2, a)
         if scaled and any(st[4] != 1.0 for st in state["stage"][:k]) and not bool(torch.isfinite(best).all()):
-            return self._backsubstitute(params, k, rows, state, keep_linear, scaled=False)
+            if scores is not None:
+                scores.clear()
+            return self._backsubstitute(params, k, rows, state, keep_linear, scaled=False, scores=scores)
         if keep_linear and li is not None:
             lam = lam.clone()  # out of the workspace, which the next chain reuses
         linear = (lam, a) if keep_linear else None
@@ -268,9 +277,16 @@ class DeepPoly(Domain):
         return order[:, :r_max]
 
     # ------------------------------------------------------------------ entry point
-    def run(self, network: Network, box: Box, given: list[LayerBounds | None] | None = None) -> Result:
+    def run(self, network: Network, box: Box, given: list[LayerBounds | None] | None = None,
+            branching_scores: bool = False) -> Result:
         """`given[k]`, if set, are known sound bounds of layer k's pre-activation (e.g. from LP)
-        that are intersected in before the relaxation is chosen."""
+        that are intersected in before the relaxation is chosen; or constraints on it (ReLU
+        splits, reach.relu_bab: [0, inf) active, (-inf, 0] inactive), which restrict the bounds
+        to the inputs whose pre-activation, as the network evaluates it, satisfies them. A box
+        whose bounds cross after the intersection holds no such input: it is marked in
+        `extra["infeasible"]` (B,) and its bounds from there on are meaningless (set to 0 to stay
+        finite). `branching_scores=True` puts the output chain's intercept scores per layer
+        (see _backsubstitute) in `extra["branching_scores"]`."""
         lo, hi, batch_shape, empty = self.prepare(network, box)
         params = network.params(self.dtype)
         L = len(params)
@@ -279,6 +295,8 @@ class DeepPoly(Domain):
         ibp = (lo, hi)  # plain interval propagation alongside, intersected in at every layer
         layer_bounds: list[LayerBounds] = []
         linear = None
+        infeasible = torch.zeros(lo.shape[0], dtype=torch.bool)
+        scores = [] if branching_scores else None
         for k, p in enumerate(params):
             if self.sound:
                 mag = self.magnitude(p, x_lo, x_hi)
@@ -298,7 +316,8 @@ class DeepPoly(Domain):
                 every = last or not p.relu or self.refine_stable
                 rows = None if every else self._rows(unstable)
                 if rows is None or rows.numel():
-                    best, lin = self._backsubstitute(params, k, rows, state, keep_linear=last)
+                    best, lin = self._backsubstitute(params, k, rows, state, keep_linear=last,
+                                                     scores=scores if last else None)
                     R = p.n_out if rows is None else rows.shape[-1]
                     new_hi, new_lo = best[:, :R], -best[:, R:]
                     if rows is None:
@@ -329,6 +348,11 @@ class DeepPoly(Domain):
             if given is not None and given[k] is not None:
                 g_lo, g_hi = given[k]
                 z_lo, z_hi = torch.maximum(z_lo, g_lo.to(self.dtype)), torch.minimum(z_hi, g_hi.to(self.dtype))
+                crossed = (z_lo > z_hi).any(dim=1)
+                if bool(crossed.any()):
+                    infeasible |= crossed
+                    z_lo = torch.where(infeasible.unsqueeze(1), 0.0, z_lo)
+                    z_hi = torch.where(infeasible.unsqueeze(1), 0.0, z_hi)
             layer_bounds.append((z_lo, z_hi))
             if k == 0:
                 ibp = (z_lo, z_hi)
@@ -355,4 +379,7 @@ class DeepPoly(Domain):
         out = self.finish(x_lo, x_hi, batch_shape, empty)
         res = Result(out, layer_bounds, Box(lo, hi, _check=False))
         res.extra["linear"] = linear
+        res.extra["infeasible"] = infeasible
+        if scores is not None:  # collected from layer L-2 down; None where no ReLU
+            res.extra["branching_scores"] = scores[::-1] + [None]
         return res
