@@ -37,9 +37,9 @@ from . import definitions as defs
 from .run import RunFormatError, load_run, snapshots
 
 try:
-    from reach.bab import SPLITS as _SPLITS
+    from reach.bab import CHECK_SPLITS as _SPLITS
 except ImportError:  # reach without branch and bound: vnnlib answers unknown
-    _SPLITS = ("smear",)
+    _SPLITS = ("auto",)
 
 EXIT_HOLDS, EXIT_VIOLATED, EXIT_UNKNOWN, EXIT_BAD_INPUT = 0, 1, 2, 3
 _EXIT = {"holds": EXIT_HOLDS, "unsat": EXIT_HOLDS, "violated": EXIT_VIOLATED, "sat": EXIT_VIOLATED}
@@ -485,10 +485,12 @@ def _result_text(verdict: str, x=None, y=None) -> str:
 
 
 def decide_vnnlib(model: str, prop: str, timeout: float | None, domain: str, max_leaves: int = 1_000_000,
-                  split: str = "smear", attack_share: float = 0.5) -> tuple[str, object, object, dict]:
+                  split: str = "auto", attack_share: float = 0.5) -> tuple[str, object, object, dict]:
     """(verdict, x, y, info): verdict in sat / unsat / timeout / unknown. Input errors raise.
 
-    Per input box, up to two `reach.check` runs: `domain` with `split` for (1 - attack_share)
+    Per input box, up to two `reach.check` runs: `domain` with `split` (input splitting with a
+    heuristic, "relu" for ReLU splitting, "auto": input splitting up to reach.bab.AUTO_INPUT_DIMS
+    inputs, ReLU splitting above) for (1 - attack_share)
     of the box's share of the time, then, if undecided, a falsification-minded run (interval
     bounds, longest-edge splits, 1024 attack samples per leaf: cheap boxes, so many small
     leaves for the falsifier) for the rest. Either may prove or refute; a refutation counts
@@ -532,13 +534,13 @@ def decide_vnnlib(model: str, prop: str, timeout: float | None, domain: str, max
             info["domain_boxes"] += int(st.get("domain_boxes", 0))
             if r.verdict == "holds":
                 info["holds"] += 1
-                info["decided_by"].append(f"{dom}/{spl}")
+                info["decided_by"].append(f"{dom}/{st.get('split', spl)}")
                 decided = True
                 break
             if r.verdict == "violated" and r.counterexample is not None:
                 ok = recheck_counterexample(session, shape, torch.as_tensor(r.counterexample).double().numpy(), box, polys)
                 if ok is not None:
-                    info["decided_by"].append(f"{dom}/{spl}")
+                    info["decided_by"].append(f"{dom}/{st.get('split', spl)}")
                     info["seconds"] = round(time.perf_counter() - t0, 3)
                     return "sat", ok[0], ok[1], info
                 info["unconfirmed"] += 1
@@ -701,8 +703,10 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--timeout", type=_positive, default=None, help="seconds (VNN-COMP instance timeout)")
     q.add_argument("--result", help="write the VNN-COMP result file here")
     q.add_argument("--max-leaves", type=_positive_int, default=1_000_000,
-                   help="input-splitting budget per input box (default 1e6: the timeout decides)")
-    q.add_argument("--split", default="smear", choices=_SPLITS, help="reach.check's split heuristic (default smear)")
+                   help="leaf (subdomain) budget per input box (default 1e6: the timeout decides)")
+    q.add_argument("--split", default="auto", choices=_SPLITS,
+                   help="input (= smear), longest, smear, sb: split the input box; relu: split ReLU phases; "
+                        "auto (default): input for up to 10 inputs, relu above")
     q.add_argument("--attack-share", type=_share, default=0.5,
                    help="share of the time for a second, falsification-minded run (interval, longest edge); 0 disables")
     q.add_argument("--verbose", action="store_true", help="print statistics to stderr")
