@@ -1,0 +1,127 @@
+"""ReLU-splitting branch and bound (reach.relu_bab, `check(split="relu")`): verdicts against the
+exact MILP reference, soundness of the per-subdomain bounds over the inputs that satisfy the
+subdomain's split constraints, a property only ReLU splitting proves, and the frontier cap."""
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings, strategies as st
+
+import reach
+from reach import Box, LinearProperty
+from reach.domains.deeppoly import DeepPoly
+from reach.relu_bab import hidden_widths, split_given
+from reach.testing import network_and_box, random_network
+from tests.profiles import examples
+
+
+def _at_most(net, box, t):  # the property y_0 <= t (unsafe: y_0 >= t), as VNN-LIB writes it
+    A = torch.zeros(1, net.output_dim, dtype=torch.float64)
+    A[0, 0] = -1.0
+    return LinearProperty([(A, torch.tensor([-t], dtype=torch.float64))])
+
+
+CASES = [([3, 8, 8, 1], 0.5), ([5, 12, 12, 1], 0.3), ([6, 16, 8, 8, 1], 0.25), ([8, 10, 10, 1], 0.3)]
+
+
+@pytest.mark.parametrize("widths,radius", CASES)
+def test_relu_bab_agrees_with_the_exact_reference(widths, radius):
+    net = random_network(widths, seed=sum(widths))
+    c = torch.from_numpy(np.random.default_rng(1).standard_normal(widths[0]))
+    box = Box(c - radius, c + radius)
+    ex = reach.exact_bounds(net, box, bigm="deeppoly")
+    lo, hi = float(ex.lower[0]), float(ex.upper[0])
+    safe = reach.check(net, box, _at_most(net, box, hi + 0.05 * (hi - lo)), split="relu", max_leaves=20_000)
+    assert safe.verdict == "holds", safe.stats
+    bad = reach.check(net, box, _at_most(net, box, hi - 0.2 * (hi - lo)), split="relu", max_leaves=20_000)
+    assert bad.verdict == "violated", bad.stats
+    assert float(bad.output[0]) > hi - 0.2 * (hi - lo) and bool(box.contains(bad.counterexample))
+
+
+def _pre_activations(net, x):
+    """Pre-activations of the ReLU layers, (M, H), and the output, as Network.__call__ computes
+    them in x's dtype."""
+    zs = []
+    for p in net.params(x.dtype):
+        x = torch.nn.functional.linear(x, p.W, p.b)
+        if p.relu:
+            zs.append(x)
+            x = torch.relu(x)
+    return torch.cat(zs, dim=-1), x
+
+
+@settings(max_examples=examples(60))
+@given(network_and_box(min_depth=2, max_depth=4, max_width=12, max_input_dim=6), st.integers(0, 2**31 - 1),
+       st.sampled_from([torch.float64, torch.float32]))
+def test_subdomain_bounds_contain_every_point_that_satisfies_the_splits(case, seed, dtype):
+    net, box = case
+    H = sum(hidden_widths(net))
+    if H == 0:
+        return
+    gen = torch.Generator().manual_seed(seed)
+    x = box.sample(512, gen).reshape(-1, box.dim)  # (M, n)
+    z64, _ = _pre_activations(net, x)
+    # phases of one sampled point on a random subset of neurons (a subdomain it lies in), some flipped
+    fixed = torch.rand(H, generator=gen) < 0.5
+    phase = torch.where(z64[0] >= 0, 1, -1)
+    flip = torch.rand(H, generator=gen) < 0.1
+    phases = torch.where(fixed, torch.where(flip, -phase, phase), 0).to(torch.int8).unsqueeze(0)
+    res = DeepPoly(dtype=dtype).run(net, Box(box.lower.unsqueeze(0), box.upper.unsqueeze(0)),
+                                    given=split_given(net, phases, dtype))
+    lower, upper = res.output.lower[0].double(), res.output.upper[0].double()
+    for ev in (torch.float64, torch.float32):
+        z, y = _pre_activations(net, x.to(ev))
+        z, y = z.double(), y.double()
+        ok = ((z >= 0) | (phases[0] != 1)) & ((z <= 0) | (phases[0] != -1))
+        inside = ok.all(dim=1)
+        if bool(res.extra["infeasible"][0]):
+            assert not inside.any(), f"declared infeasible, but {int(inside.sum())} points satisfy the splits ({ev})"
+            continue
+        y = y[inside]
+        assert bool(((y >= lower) & (y <= upper)).all()), (
+            f"{ev} output outside the subdomain's bounds: {y[~((y >= lower) & (y <= upper)).all(dim=1)][:3]} "
+            f"not in [{lower}, {upper}]")
+
+
+def _needs_relu_splits(fraction=0.1):
+    """A network and property that DeepPoly and interval leave unknown but that hold (the
+    threshold `fraction` of the way from the true maximum to DeepPoly's bound)."""
+    net = random_network([4, 12, 12, 1], seed=4)
+    box = Box(torch.full((4,), -0.4, dtype=torch.float64), torch.full((4,), 0.4, dtype=torch.float64))
+    ex = reach.exact_bounds(net, box, bigm="deeppoly")
+    dp = reach.bounds(net, box, "deeppoly")
+    lo, hi = float(ex.lower[0]), float(ex.upper[0])
+    t = hi + fraction * (float(dp.upper[0]) - hi)  # above the true maximum, below DeepPoly's bound
+    return net, box, _at_most(net, box, t)
+
+
+def test_a_property_that_needs_relu_splits_is_proved():
+    net, box, prop = _needs_relu_splits()
+    for dom in ("interval", "deeppoly"):
+        assert not bool(prop.proved_by(reach.bounds(net.with_spec(prop.C), box, dom).lower).all()), dom
+    r = reach.check(net, box, prop, split="relu", max_leaves=50_000)
+    assert r.verdict == "holds", r.stats
+    assert r.stats["splits"] > 0 and r.stats["split"] == "relu"
+
+
+def test_the_frontier_cap_returns_unknown_instead_of_growing():
+    net, box, prop = _needs_relu_splits(fraction=1e-4)  # many subdomains to prove
+    r = reach.check(net, box, prop, split="relu", max_frontier=4, batch_size=1)
+    assert r.verdict == "unknown" and r.stats["stopped"] == "max_frontier"
+    assert r.stats["max_open"] <= 4
+    r = reach.check(net, box, prop, split="relu", max_leaves=5)
+    assert r.verdict == "unknown" and r.stats["stopped"] == "max_leaves" and r.stats["leaves"] <= 5
+    r = reach.check(net, box, prop, split="smear", max_frontier=4, batch_size=2)  # input splitting too
+    assert r.verdict == "unknown" and r.stats["stopped"] == "max_frontier"
+
+
+def test_auto_splits_the_input_for_few_inputs_and_relus_for_many():
+    net, box, prop = _needs_relu_splits()
+    assert reach.check(net, box, prop, split="auto", max_leaves=2).stats["split"] == "smear"
+    wide = random_network([12, 8, 1], seed=0)
+    wbox = Box(torch.zeros(12, dtype=torch.float64), torch.full((12,), 0.1, dtype=torch.float64))
+    r = reach.check(wide, wbox, _at_most(wide, wbox, 1e6), split="auto")
+    assert r.stats["split"] == "relu" and r.verdict == "holds"
+    assert reach.check(wide, wbox, _at_most(wide, wbox, 1e6), "interval", split="auto").stats["split"] == "smear"
+    with pytest.raises(ValueError, match="needs domain='deeppoly'"):
+        reach.check(wide, wbox, _at_most(wide, wbox, 1e6), "interval", split="relu")
