@@ -90,6 +90,86 @@ def _bound(dom: DeepPoly, spec: Network, input_box: Box, phases: torch.Tensor):
     return res, lo, hi, score
 
 
+def _crown_lower(params, x_lo, x_hi, bounds, alpha, beta, signs):
+    """Lower bounds (B, R) of the spec network's rows by CROWN back-substitution over fixed
+    pre-activation bounds, differentiable in the lower slopes `alpha[k]` (B, n_k) and the split
+    multipliers `beta[k]` (B, R, n_k) >= 0 (the term -beta s z, s = +1 active / -1 inactive).
+    Exact float64 arithmetic assumed: this only *chooses* alpha and beta; the bound used is
+    DeepPoly's, recomputed soundly with them (`_optimised`)."""
+    Lam = params[-1].W.expand(x_lo.shape[0], -1, -1)  # (B, R, n)
+    const = params[-1].b.expand(x_lo.shape[0], -1)
+    for i in range(len(params) - 2, -1, -1):
+        p = params[i]
+        if p.relu:
+            l, u = bounds[i]
+            unstable = (l < 0) & (u > 0)
+            one = (l >= 0).to(l.dtype)
+            su = torch.where(unstable, u / (u - l).clamp(min=1e-300), one)
+            tu = torch.where(unstable, -su * l, torch.zeros_like(l))
+            sl = torch.where(unstable, alpha[i], one)
+            neg = Lam.clamp(max=0)
+            const = const + (neg * tu.unsqueeze(1)).sum(dim=-1)
+            Lam = Lam.clamp(min=0) * sl.unsqueeze(1) + neg * su.unsqueeze(1) - beta[i] * signs[i].unsqueeze(1)
+        const = const + Lam @ p.b
+        Lam = Lam @ p.W
+    c, w = (x_lo + x_hi) / 2, (x_hi - x_lo) / 2
+    return const + (Lam @ c.unsqueeze(-1)).squeeze(-1) - (Lam.abs() @ w.unsqueeze(-1)).squeeze(-1)
+
+
+def _optimised(dom: DeepPoly, spec: Network, input_box: Box, phases, res, prop, iters: int, lr: float = 0.1):
+    """Output lower bounds (B, R) from DeepPoly with alpha-CROWN lower slopes and beta-CROWN
+    multipliers of the split constraints, chosen by `iters` Adam steps on `_crown_lower` (the
+    property's rows not yet proved weigh in), then applied in one sound DeepPoly call
+    (`output_only`, the hidden layers' bounds of `res` given). Sound whatever the optimiser
+    finds: DeepPoly keeps only multipliers of allowed sign and clamps alpha to [0, 1]."""
+    B = phases.shape[0]
+    params = spec.params(torch.float64)
+    bounds = [(l.detach().double(), u.detach().double()) for l, u in res.layer_bounds]
+    signs, start = [], 0
+    for layer in spec.layers:
+        if layer.relu:
+            n = layer.W.shape[0]
+            signs.append(phases[:, start : start + n].double())
+            start += n
+        else:
+            signs.append(None)
+    x_lo = input_box.lower.double().expand(B, -1)
+    x_hi = input_box.upper.double().expand(B, -1)
+    R = params[-1].W.shape[0]
+    alpha, beta, opt_vars = [], [], []
+    for k, layer in enumerate(spec.layers):
+        if layer.relu:
+            l, u = bounds[k]
+            a = (u > -l).double().requires_grad_(True)  # DeepPoly's adaptive choice to start from
+            b = torch.zeros(B, R, l.shape[1], dtype=torch.float64, requires_grad=True)
+            opt_vars += [a, b]
+        else:
+            a = b = None
+        alpha.append(a)
+        beta.append(b)
+    opt = torch.optim.Adam(opt_vars, lr=lr)
+    d = prop.d.double()
+    for _ in range(iters):
+        with torch.enable_grad():
+            lower = _crown_lower(params, x_lo, x_hi, bounds, alpha, beta, signs)
+            loss = -(lower - d).clamp(max=0).sum()  # push the rows that are not yet above d
+            opt.zero_grad()
+            loss.backward()
+        opt.step()
+        with torch.no_grad():
+            for a, b in zip(alpha, beta):
+                if a is not None:
+                    a.clamp_(0, 1)
+                    b.clamp_(min=0)
+    with torch.no_grad():
+        lagrange = [None if b is None else b * s.unsqueeze(1) for b, s in zip(beta, signs)]
+        given = [(l, u) for l, u in res.layer_bounds[:-1]] + [None]
+        box = Box(input_box.lower.expand(B, -1), input_box.upper.expand(B, -1), _check=False)
+        out = dom.run(spec, box, given=given, alpha=[None if a is None else a.detach() for a in alpha],
+                      lagrange=lagrange, output_only=True)
+    return out.output.lower
+
+
 def _choose_neurons(lo, hi, score, phases) -> torch.Tensor:
     """(B,) the neuron to split per subdomain (-1 where none is unstable and free)."""
     free = (phases == 0) & (lo < 0) & (hi > 0)
@@ -99,6 +179,15 @@ def _choose_neurons(lo, hi, score, phases) -> torch.Tensor:
     return torch.where(free.any(dim=1), best, -1)
 
 
+class _Sub:
+    def __init__(self, layer_bounds):
+        self.layer_bounds = layer_bounds
+
+
+def _subresult(res, mask):
+    return _Sub([(l[mask], u[mask]) for l, u in res.layer_bounds])
+
+
 def default_max_frontier(network: Network, budget_bytes: int = 1 << 28) -> int:
     """Open subdomains kept at most: `budget_bytes` of int8 phase vectors."""
     return max(2, budget_bytes // max(1, sum(hidden_widths(network))))
@@ -106,7 +195,7 @@ def default_max_frontier(network: Network, budget_bytes: int = 1 << 28) -> int:
 
 def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier, *, max_leaves: int,
                max_frontier: int | None, timeout: float | None, batch_size: int | None, t0: float,
-               **domain_options):
+               optimise: int = 20, **domain_options):
     """The ReLU-splitting search; `check` has validated the arguments. Returns (verdict,
     counterexample, output, stats)."""
     spec = network.with_spec(prop.C)
@@ -130,6 +219,14 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
         stats["domain_boxes"] += phases.shape[0]
         infeasible = res.extra["infeasible"]
         proved = infeasible | prop.proved_by(res.output.lower)
+        if optimise > 0 and not bool(proved.all()):  # alpha/beta-optimised bounds for the others
+            todo = ~proved
+            sub = _subresult(res, todo)
+            low = _optimised(dom, spec, input_box, phases[todo], sub, prop, optimise)
+            better = prop.proved_by(torch.maximum(low, res.output.lower[todo]))
+            stats["proved_by_optimised"] = stats.get("proved_by_optimised", 0) + int(better.sum())
+            proved = proved.clone()
+            proved[todo] = better
         stats["proved"] += int(proved.sum())
         stats["infeasible"] += int(infeasible.sum())
         found = falsifier.search(lo_box, hi_box)

@@ -153,11 +153,16 @@ class DeepPoly(Domain):
         return rel * mag + self.err.compute_abs(n) * 2
 
     # ------------------------------------------------------------------ the chain
-    def _backsubstitute(self, params, k, rows, state, keep_linear=False, scaled=True, scores=None):
+    def _backsubstitute(self, params, k, rows, state, keep_linear=False, scaled=True, scores=None, lagrange=None):
         """Upper bounds of the stacked rows [z_k[rows]; -z_k[rows]], (B, 2R), best over stages.
         `scores`, a list, receives per layer i (from k-1 down) what the upper lines' intercepts
         cost the lower bounds of the rows, summed over rows: sum_r [lam_{R+r}]_+ tu_i, (B, n_i),
         or None for a layer without ReLU (BaBSR's intercept score, reach.relu_bab).
+        `lagrange[i]`, (B, R, n_i) or None: multipliers mu added to the negated rows' coefficients
+        of z_i (beta-CROWN's split terms: -z_r <= -z_r + mu . z_i wherever mu_j z_ij >= 0 on the
+        inputs bounded). Only signs that layer i's bounds allow are kept (mu_j >= 0 where
+        l_ij >= 0, <= 0 where u_ij <= 0, 0 elsewhere), so any mu gives a sound bound; the
+        rounding of the added products is charged to the constant term.
         `scaled`: concretise with the pre-scaled stage vectors (_mv_stage); should any bound
         come out non-finite, the chain is recomputed without them, so that an overflow of the
         scaled products can never show."""
@@ -215,6 +220,8 @@ class DeepPoly(Domain):
                     mj = free[1]
                     M = torch.mul(lam, sl.unsqueeze(1), out=ws.view(mj, (B, R2, q.n_out)))  # (B, 2R, n_{i+1})
                 M.addcmul_(P, d.unsqueeze(1))
+                if lagrange is not None and lagrange[i] is not None:
+                    a = self._add_lagrange(M, a, lagrange[i], state, i, q)
             else:
                 M, mj = lam, li
                 if scores is not None:
@@ -240,11 +247,36 @@ class DeepPoly(Domain):
         if scaled and any(st[4] != 1.0 for st in state["stage"][:k]) and not bool(torch.isfinite(best).all()):
             if scores is not None:
                 scores.clear()
-            return self._backsubstitute(params, k, rows, state, keep_linear, scaled=False, scores=scores)
+            return self._backsubstitute(params, k, rows, state, keep_linear, scaled=False, scores=scores,
+                                        lagrange=lagrange)
         if keep_linear and li is not None:
             lam = lam.clone()  # out of the workspace, which the next chain reuses
         linear = (lam, a) if keep_linear else None
         return best, linear
+
+    def _add_lagrange(self, M, a, mu, state, i, q: LayerParams):
+        """M (B, 2R, n_i) += mu on the negated rows (in place), and the constant a (B, 2R) gets
+        mu . b_i (the bias part of mu . z_i, which the substitution of lam does not see) plus
+        the rounding: |mu| v_i (products with W and the network's error, as for M), the
+        addition M + mu (u (|M| + |mu|) |z_i|) and the n_i-term sum mu . b_i (gamma |mu| |b_i|)."""
+        R = a.shape[1] // 2
+        z_lo, z_hi = state["bounds"][i]
+        mu = mu.to(M.dtype)
+        mu = torch.where((z_lo >= 0).unsqueeze(1), mu.clamp(min=0),
+                         torch.where((z_hi <= 0).unsqueeze(1), mu.clamp(max=0), torch.zeros_like(mu)))
+        low = M[:, R:]
+        extra = (mu * q.b).sum(dim=-1)
+        if self.sound:
+            mag = state["mag"][i].unsqueeze(1)  # bounds |z_i|
+            u = self.err.u
+            g = 2 * gamma(q.n_out + 2, self.dtype)
+            err = (mu.abs() * (state["v"][i].unsqueeze(1) + 2 * u * mag + g * q.absb)).sum(dim=-1)
+            err = err + 2 * u * (low.abs() * mag).sum(dim=-1)
+            extra = extra + 2 * err  # twice: covers the rounding of these sums themselves
+        low.add_(mu)
+        a = a.clone()
+        a[:, R:] = self.err.up(a[:, R:] + extra)
+        return a
 
     @staticmethod
     def _stage_rows(state, i, scaled):
@@ -278,7 +310,8 @@ class DeepPoly(Domain):
 
     # ------------------------------------------------------------------ entry point
     def run(self, network: Network, box: Box, given: list[LayerBounds | None] | None = None,
-            branching_scores: bool = False) -> Result:
+            branching_scores: bool = False, alpha: list | None = None, lagrange: list | None = None,
+            output_only: bool = False) -> Result:
         """`given[k]`, if set, are known sound bounds of layer k's pre-activation (e.g. from LP)
         that are intersected in before the relaxation is chosen; or constraints on it (ReLU
         splits, reach.relu_bab: [0, inf) active, (-inf, 0] inactive), which restrict the bounds
@@ -286,11 +319,18 @@ class DeepPoly(Domain):
         whose bounds cross after the intersection holds no such input: it is marked in
         `extra["infeasible"]` (B,) and its bounds from there on are meaningless (set to 0 to stay
         finite). `branching_scores=True` puts the output chain's intercept scores per layer
-        (see _backsubstitute) in `extra["branching_scores"]`."""
+        (see _backsubstitute) in `extra["branching_scores"]`.
+
+        For reach.relu_bab's optimised bound (alpha-/beta-CROWN's parameters, any values sound):
+        `alpha[k]` (B, n_k), lower slopes of layer k's unstable neurons, clamped to [0, 1]
+        (relu(z) >= alpha z for those); `lagrange[k]` (B, n_out, n_k), multipliers of the
+        output chain (_backsubstitute); `output_only=True` back-substitutes the output layer only,
+        the hidden layers keeping interval bounds intersected with `given` (pass sound ones)."""
         lo, hi, batch_shape, empty = self.prepare(network, box)
         params = network.params(self.dtype)
         L = len(params)
-        state = {"B": lo.shape[0], "eps": [], "v": [], "relax": [], "stage": [self._stage(lo, hi)], "x": [], "X": []}
+        state = {"B": lo.shape[0], "eps": [], "v": [], "relax": [], "stage": [self._stage(lo, hi)], "x": [], "X": [],
+                 "mag": [], "bounds": []}
         x_lo, x_hi = lo, hi
         ibp = (lo, hi)  # plain interval propagation alongside, intersected in at every layer
         layer_bounds: list[LayerBounds] = []
@@ -306,18 +346,20 @@ class DeepPoly(Domain):
                 mag = torch.zeros(x_lo.shape[0], p.n_out, dtype=self.dtype)
                 state["eps"].append(mag)
             state["v"].append(self._subst_error(p, mag))
+            state["mag"].append(mag)
             z_lo, z_hi = interval_affine(self, p, x_lo, x_hi, mag if self.sound else None)
             if k > 0 and self.concretize_every_layer:
                 ibp = interval_affine(self, p, *ibp)
                 z_lo, z_hi = torch.maximum(z_lo, ibp[0]), torch.minimum(z_hi, ibp[1])
             last = k == L - 1
-            if k > 0:
+            if k > 0 and (last or not output_only):
                 unstable = (z_lo < 0) & (z_hi > 0)
                 every = last or not p.relu or self.refine_stable
                 rows = None if every else self._rows(unstable)
                 if rows is None or rows.numel():
                     best, lin = self._backsubstitute(params, k, rows, state, keep_linear=last,
-                                                     scores=scores if last else None)
+                                                     scores=scores if last else None,
+                                                     lagrange=lagrange if last else None)
                     R = p.n_out if rows is None else rows.shape[-1]
                     new_hi, new_lo = best[:, :R], -best[:, R:]
                     if rows is None:
@@ -354,10 +396,15 @@ class DeepPoly(Domain):
                     z_lo = torch.where(infeasible.unsqueeze(1), 0.0, z_lo)
                     z_hi = torch.where(infeasible.unsqueeze(1), 0.0, z_hi)
             layer_bounds.append((z_lo, z_hi))
+            state["bounds"].append((z_lo, z_hi))
             if k == 0:
                 ibp = (z_lo, z_hi)
             if p.relu:
-                state["relax"].append(self._relaxation(z_lo, z_hi))
+                su, tu, sl = self._relaxation(z_lo, z_hi)
+                if alpha is not None and alpha[k] is not None:
+                    unstable_k = (z_lo < 0) & (z_hi > 0)
+                    sl = torch.where(unstable_k, alpha[k].to(self.dtype).clamp(0, 1), sl)
+                state["relax"].append((su, tu, sl))
                 x_lo, x_hi = interval_relu(z_lo, z_hi)
                 ibp = interval_relu(*ibp)
             else:

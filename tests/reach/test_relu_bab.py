@@ -66,9 +66,21 @@ def test_subdomain_bounds_contain_every_point_that_satisfies_the_splits(case, se
     phase = torch.where(z64[0] >= 0, 1, -1)
     flip = torch.rand(H, generator=gen) < 0.1
     phases = torch.where(fixed, torch.where(flip, -phase, phase), 0).to(torch.int8).unsqueeze(0)
-    res = DeepPoly(dtype=dtype).run(net, Box(box.lower.unsqueeze(0), box.upper.unsqueeze(0)),
-                                    given=split_given(net, phases, dtype))
+    one = Box(box.lower.unsqueeze(0), box.upper.unsqueeze(0))
+    res = DeepPoly(dtype=dtype).run(net, one, given=split_given(net, phases, dtype))
     lower, upper = res.output.lower[0].double(), res.output.upper[0].double()
+    if not bool(res.extra["infeasible"][0]):
+        # any lower slopes and multipliers (the optimiser's choice) are sound: draw wild ones, of
+        # both signs (DeepPoly keeps only those the bounds allow), on the output chain alone
+        alpha = [torch.rand(1, l.W.shape[0], generator=gen, dtype=torch.float64) * 2 - 0.5 if l.relu else None
+                 for l in net.layers]
+        scale = 10.0 ** float(torch.randint(-3, 3, (1,), generator=gen))
+        lagrange = [torch.randn(1, net.output_dim, l.W.shape[0], generator=gen, dtype=torch.float64) * scale
+                    if l.relu else None for l in net.layers]
+        given_b = [(lo_, hi_) for lo_, hi_ in res.layer_bounds[:-1]] + [None]
+        opt = DeepPoly(dtype=dtype).run(net, one, given=given_b, alpha=alpha, lagrange=lagrange, output_only=True)
+        lower = torch.maximum(lower, opt.output.lower[0].double())  # both must hold
+        upper = torch.minimum(upper, opt.output.upper[0].double())
     for ev in (torch.float64, torch.float32):
         z, y = _pre_activations(net, x.to(ev))
         z, y = z.double(), y.double()
