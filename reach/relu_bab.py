@@ -90,12 +90,13 @@ def _bound(dom: DeepPoly, spec: Network, input_box: Box, phases: torch.Tensor):
     return res, lo, hi, score
 
 
-def _crown_lower(params, x_lo, x_hi, bounds, alpha, beta, signs):
+def _crown_lower(params, x_lo, x_hi, bounds, alpha, beta, signs, minimisers=False):
     """Lower bounds (B, R) of the spec network's rows by CROWN back-substitution over fixed
     pre-activation bounds, differentiable in the lower slopes `alpha[k]` (B, n_k) and the split
     multipliers `beta[k]` (B, R, n_k) >= 0 (the term -beta s z, s = +1 active / -1 inactive).
     Exact float64 arithmetic assumed: this only *chooses* alpha and beta; the bound used is
-    DeepPoly's, recomputed soundly with them (`_optimised`)."""
+    DeepPoly's, recomputed soundly with them (`_optimised`). `minimisers=True` also returns
+    the box vertices that minimise each row's linear bound, (B, R, n): attack candidates."""
     Lam = params[-1].W.expand(x_lo.shape[0], -1, -1)  # (B, R, n)
     const = params[-1].b.expand(x_lo.shape[0], -1)
     for i in range(len(params) - 2, -1, -1):
@@ -113,7 +114,10 @@ def _crown_lower(params, x_lo, x_hi, bounds, alpha, beta, signs):
         const = const + Lam @ p.b
         Lam = Lam @ p.W
     c, w = (x_lo + x_hi) / 2, (x_hi - x_lo) / 2
-    return const + (Lam @ c.unsqueeze(-1)).squeeze(-1) - (Lam.abs() @ w.unsqueeze(-1)).squeeze(-1)
+    lower = const + (Lam @ c.unsqueeze(-1)).squeeze(-1) - (Lam.abs() @ w.unsqueeze(-1)).squeeze(-1)
+    if minimisers:
+        return lower, torch.where(Lam > 0, x_lo.unsqueeze(1), x_hi.unsqueeze(1))
+    return lower
 
 
 def _optimised(dom: DeepPoly, spec: Network, input_box: Box, phases, res, prop, iters: int, lr: float = 0.1):
@@ -162,12 +166,13 @@ def _optimised(dom: DeepPoly, spec: Network, input_box: Box, phases, res, prop, 
                     a.clamp_(0, 1)
                     b.clamp_(min=0)
     with torch.no_grad():
+        _, candidates = _crown_lower(params, x_lo, x_hi, bounds, alpha, beta, signs, minimisers=True)
         lagrange = [None if b is None else b * s.unsqueeze(1) for b, s in zip(beta, signs)]
         given = [(l, u) for l, u in res.layer_bounds[:-1]] + [None]
         box = Box(input_box.lower.expand(B, -1), input_box.upper.expand(B, -1), _check=False)
         out = dom.run(spec, box, given=given, alpha=[None if a is None else a.detach() for a in alpha],
                       lagrange=lagrange, output_only=True)
-    return out.output.lower
+    return out.output.lower, candidates
 
 
 def _choose_neurons(lo, hi, score, phases) -> torch.Tensor:
@@ -222,7 +227,12 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
         if optimise > 0 and not bool(proved.all()):  # alpha/beta-optimised bounds for the others
             todo = ~proved
             sub = _subresult(res, todo)
-            low = _optimised(dom, spec, input_box, phases[todo], sub, prop, optimise)
+            low, candidates = _optimised(dom, spec, input_box, phases[todo], sub, prop, optimise)
+            found = falsifier.confirm(candidates.reshape(-1, candidates.shape[-1]))  # the bound's own minimisers
+            if found is not None:
+                stats["leaves"] = created
+                stats["found_by"] = "bound minimiser"
+                return "violated", found[0], found[1], stats
             better = prop.proved_by(torch.maximum(low, res.output.lower[todo]))
             stats["proved_by_optimised"] = stats.get("proved_by_optimised", 0) + int(better.sum())
             proved = proved.clone()
