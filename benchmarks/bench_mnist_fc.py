@@ -2,6 +2,7 @@
 
     python3 benchmarks/bench_mnist_fc.py                      # first 6 instances, 60 s, input and relu
     python3 benchmarks/bench_mnist_fc.py --first 12 --timeout 30 --splits relu auto
+    python3 benchmarks/bench_mnist_fc.py --every 15 --out benchmarks/results/mnist_fc_spread.json  # 6 across the 3 nets
 
 One process per instance and split mode (as VNN-COMP runs a verifier), the instance's listed
 timeout capped at --timeout; the answer is read from the result file. `verify` itself re-checks
@@ -60,6 +61,7 @@ def commit() -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--first", type=int, default=6, help="the first N instances of instances.csv (default 6)")
+    ap.add_argument("--every", type=int, default=1, help="take every K-th instance (before --first; default 1)")
     ap.add_argument("--timeout", type=float, default=60.0, help="per-instance cap in seconds (default 60)")
     ap.add_argument("--splits", nargs="+", default=["input", "relu"], help="verify vnnlib --split values")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "mnist_fc.json"))
@@ -69,7 +71,7 @@ def main(argv=None) -> int:
         print("mnist_fc data not found (set MNIST_FC_DIR)", file=sys.stderr)
         return 2
     with open(data / "instances.csv") as f:
-        instances = [row for row in csv.reader(f) if row][: args.first]
+        instances = [row for row in csv.reader(f) if row][:: args.every][: args.first]
     rows = []
     load0 = os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:
