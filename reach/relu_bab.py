@@ -10,10 +10,15 @@ constraints (`DeepPoly.run(given=...)`: the pre-activation bounds of a split neu
 every later layer's back-substitution sees the exact ReLU), excludes every unsafe polytope, or
 when its clamped bounds cross (l > u: no input satisfies its constraints).
 
-The split constraints enter only through those clamps: no Lagrangian (beta-CROWN) terms, no
-optimised slopes (alpha). So a subdomain whose neurons are all fixed is bounded over the whole
-box with a linear network, not over the polytope its constraints cut out: it may stay unproved
-("nothing to split").
+Subdomains that bound leaves unproved get a second one (`_optimised`): alpha-CROWN lower slopes
+and beta-CROWN multipliers of the split constraints, chosen by a few Adam steps on a plain
+differentiable CROWN bound (`_crown_lower`, float64, no rounding: it only chooses), then applied
+in one sound DeepPoly call on the output chain, which accepts any values (it clamps alpha to
+[0, 1], keeps multipliers of the allowed sign only and charges their rounding). The box vertices
+minimising the optimised linear bounds are tried as counterexamples. Without the multipliers a
+subdomain whose neurons are all fixed is bounded over the whole box, not over the polytope its
+constraints cut out; with them (at the optimum) over that polytope. One that stays unproved
+with nothing left to split stops the search ("nothing to split").
 
 Branching: BaBSR's intercept score (Bunel et al., "Branch and bound for piecewise linear neural
 network verification", JMLR 2020): for an unstable neuron, the amount by which the intercept of
