@@ -498,6 +498,8 @@ def decide_vnnlib(model: str, prop: str, timeout: float | None, domain: str, max
     alone times out, the second finds the counterexample in 10-20 s.)"""
     t0 = time.perf_counter()
     deadline = t0 + timeout if timeout else None
+    if split == "relu" and domain != "deeppoly":
+        raise InputError(f"--split relu needs --domain deeppoly (its bounds carry the split constraints), got {domain}")
     net = load_onnx(model)
     spec = read_vnnlib(prop)
     if deadline is not None and time.perf_counter() >= deadline:  # the timeout covers loading too

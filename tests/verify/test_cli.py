@@ -144,6 +144,18 @@ def test_vnnlib_known_acasxu_results(tmp_path, net, prop, expected, code):
 
 
 @acas
+@needs_check
+def test_vnnlib_relu_splitting_refutes_with_an_onnxruntime_checked_counterexample(tmp_path):
+    res = tmp_path / "result.txt"
+    r = verify_cli("vnnlib", ACASXU / "ACASXU_run2a_2_1_batch_2000.onnx", ACASXU / "prop_2.vnnlib",
+                   "--timeout", 60, "--split", "relu", "--result", res, "--verbose", timeout=200)
+    assert r.returncode == 1 and res.read_text().splitlines()[0] == "sat", r.stdout + r.stderr
+    r = verify_cli("vnnlib", ACASXU / "ACASXU_run2a_2_1_batch_2000.onnx", ACASXU / "prop_2.vnnlib",
+                   "--split", "relu", "--domain", "interval")
+    bad_input(r, "--split relu needs --domain deeppoly")
+
+
+@acas
 def test_vnnlib_dimension_mismatch_is_bad_input(tmp_path):
     p = tmp_path / "p.vnnlib"
     p.write_text("(declare-const X_0 Real)(declare-const Y_0 Real)(assert (<= X_0 1))(assert (>= X_0 0))"
