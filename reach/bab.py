@@ -39,7 +39,7 @@ from .box import Box
 from .domains import get_domain
 from .network import Network
 from .property import LinearProperty
-from .relu_bab import check_relu, hidden_widths
+from .relu_bab import check_relu, hidden_widths, relu_batch_size
 
 __all__ = ["check", "CheckResult", "split_by_ratio", "RatioResult", "SPLITS", "CHECK_SPLITS", "AUTO_INPUT_DIMS",
            "RATIO_DENOMINATORS"]
@@ -273,8 +273,8 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
     phases, deeppoly only: reach.relu_bab; `leaves` is then the input box alone, with the
     verdict, and `stats` counts the subdomains), or "auto" (input splitting for up to
     AUTO_INPUT_DIMS splittable inputs or a domain other than deeppoly, else ReLU splitting).
-    `batch_size`: leaves per domain call (default 1024 for input splitting; for ReLU splitting,
-    what keeps DeepPoly's buffers under 256 MB)."""
+    `batch_size`: leaves per domain call (default: up to 1024, fewer where DeepPoly's (B, 2R, n)
+    buffers would pass 256 MB, e.g. 9 on 784-256-256-10)."""
     t0 = time.perf_counter()
     if not isinstance(network, Network):
         raise TypeError(f"check: network must be a reach.Network, got {type(network).__name__}")
@@ -312,7 +312,7 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
         stats["seconds"] = time.perf_counter() - t0
         whole = Box(input_box.lower.unsqueeze(0), input_box.upper.unsqueeze(0), _check=False)
         return CheckResult(verdict, cex, cex_out, whole, [verdict], stats)
-    batch_size = 1024 if batch_size is None else batch_size
+    batch_size = relu_batch_size(network.with_spec(prop.C)) if batch_size is None else batch_size
     if max_frontier is None:
         max_frontier = max(2, _FRONTIER_BYTES // (16 * network.input_dim))  # lower and upper in float64
     dom = get_domain(domain, sound=True, dtype=torch.float64, **domain_options)

@@ -58,7 +58,7 @@ def hidden_widths(network: Network) -> list[int]:
 
 
 def relu_batch_size(network: Network, budget_bytes: int = 1 << 28) -> int:
-    """Subdomains per DeepPoly call: its back-substitution holds three (B, 2R, n) float64
+    """Subdomains (or input leaves) per DeepPoly call: its back-substitution holds three (B, 2R, n) float64
     buffers; R and n are taken as the widest layers, so a call stays under `budget_bytes`."""
     w = max(max(layer.W.shape) for layer in network.layers)
     return max(1, min(1024, budget_bytes // (3 * 2 * w * w * 8)))
