@@ -177,7 +177,10 @@ def _optimised(dom: DeepPoly, spec: Network, input_box: Box, phases, res, prop, 
         box = Box(input_box.lower.expand(B, -1), input_box.upper.expand(B, -1), _check=False)
         out = dom.run(spec, box, given=given, alpha=[None if a is None else a.detach() for a in alpha],
                       lagrange=lagrange, output_only=True)
-    return out.output.lower, candidates
+    # two sound enclosures of the subdomain's pre-activations that cross mean it is empty: proved
+    # (said explicitly: DeepPoly's bounds past the crossing are placeholders)
+    lower = torch.where(out.extra["infeasible"].unsqueeze(1), math.inf, out.output.lower)
+    return lower, candidates
 
 
 def _choose_neurons(lo, hi, score, phases) -> torch.Tensor:
