@@ -87,15 +87,7 @@ def _replace(tree, path, fn):
     if not path:
         return fn(tree)
     head, rest = path[0], path[1:]
-    if isinstance(tree, dict):
-        out = dict(tree)
-        new = _replace(tree[head], rest, fn)
-        if new is _DROP:
-            del out[head]
-        else:
-            out[head] = new
-        return out
-    out = list(tree)
+    out = dict(tree) if isinstance(tree, dict) else list(tree)
     new = _replace(tree[head], rest, fn)
     if new is _DROP:
         del out[head]
