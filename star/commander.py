@@ -12,7 +12,9 @@ Which targets it may choose from box G_i (`candidates`), in order:
   to reach"), for the greedy choice (`restrict_greedy`) and the random one
   (`restrict_exploration`); the goal's box stays a candidate so that a box that knows one
   reachable neighbour can still be sent to the goal;
-- otherwise every box except those found unreachable (`avoid_no_reach`, ours).
+- otherwise every box except those found unreachable (`avoid_no_reach`, ours);
+- with `unoccupied_targets="skip"` (ours), never a box that no decision has begun or ended in
+  (the goal's box excepted): on PointFall the boxes under the platforms hold no reachable state.
 Greedy ties (siblings of a split share their column) go to the box nearest the task goal.
 
 What the analysis found is `known[i, j]`: +1 reach, -1 no reach, 0 not known. When a box is
@@ -39,6 +41,7 @@ class Commander:
         self.q = np.zeros((n_boxes, m, n_boxes))            # Q[start, goal box, target]
         self.updates = np.zeros(self.q.shape, np.int64)      # Q-learning updates of each entry
         self.known = np.zeros((n_boxes, n_boxes), np.int8)   # the analysis' verdict start -> target
+        self.occupied = np.zeros(n_boxes, np.int64)          # decisions that began or ended in each box
         self.epsilon = cfg.epsilon_start
         self.rng = np.random.default_rng(seed)
 
@@ -60,6 +63,11 @@ class Commander:
         ok = np.ones(self.n, bool)
         if self.cfg.self_target == "goal_box" and start != goal_box and self.n > 1:
             ok[start] = False
+        if self.cfg.unoccupied_targets == "skip":
+            seen = self.occupied > 0
+            seen[goal_box] = True
+            if (ok & seen).any():
+                ok &= seen
         row = self.known[start]
         if restrict:
             reach = ok & (row == REACH)
@@ -98,6 +106,8 @@ class Commander:
             cand = self.candidates(next_start, goal_box, self.cfg.restrict_greedy)
             boot = self.cfg.gamma * self.q[next_start, g, cand].max()
         td = reward + boot - self.q[start, g, target]
+        self.occupied[start] += 1
+        self.occupied[next_start] += 1
         self.updates[start, g, target] += 1
         self.q[start, g, target] += self._step(self.updates[start, g, target]) * td
         return float(td)
@@ -159,14 +169,18 @@ class Commander:
         for c, v in zip(children, verdicts):
             k[c, target] = _VERDICT[v]
         self.known = k
+        self.occupied = self.occupied[src].copy()  # each child as occupied as G_i (it may hold its states)
 
     def state_dict(self) -> dict:
         return {"q": self.q.copy(), "updates": self.updates.copy(), "known": self.known.copy(),
+                "occupied": self.occupied.copy(),
                 "epsilon": self.epsilon, "rng": self.rng.bit_generator.state}
 
     def load_state_dict(self, s: dict) -> None:
         self.q = np.array(s["q"])
         self.updates = np.array(s["updates"]) if "updates" in s else (self.q != 0).astype(np.int64)
         self.known = np.array(s["known"], np.int8) if "known" in s else np.array(s["reachable"], np.int8)
+        # absent in older checkpoints: every box counts as occupied (what "allow" assumes)
+        self.occupied = np.array(s["occupied"], np.int64) if "occupied" in s else np.ones(self.n, np.int64)
         self.epsilon = float(s["epsilon"])
         self.rng.bit_generator.state = s["rng"]

@@ -138,3 +138,19 @@ def test_visits_step_size_holds_the_mean_of_an_entrys_targets():
     assert -0.1 < const.q[0, 0, 1] < 0
     # Past 1/n = lr the step stays at lr.
     assert c._step(1000) == 0.01 and c._step(4) == 0.25
+
+
+def test_unoccupied_targets_skip_boxes_no_decision_began_or_ended_in():
+    # Box 2 has never held the agent: with "skip" it is no candidate (the goal's box 3 always is);
+    # with the paper's "allow" it is.
+    skip = Commander(4, CommanderConfig(goal_conditioned=False, unoccupied_targets="skip"))
+    skip.update(0, 0, 1, reward=-1.0, next_start=1, done=False)
+    assert list(skip.candidates(0, goal_box=3)) == [1, 3]
+    allow = Commander(4, CommanderConfig(goal_conditioned=False))
+    allow.update(0, 0, 1, reward=-1.0, next_start=1, done=False)
+    assert list(allow.candidates(0, goal_box=3)) == [1, 2, 3]
+    # A split box's children count as occupied as it was; before any decision only the goal's
+    # box is a candidate (the others join as the agent enters them).
+    skip.on_split(1, [1, 4], target=0, verdicts=["reach", "unknown"])
+    assert skip.occupied[4] == skip.occupied[1] > 0
+    assert list(Commander(3, CommanderConfig(unoccupied_targets="skip")).candidates(0, 2)) == [2]
