@@ -188,16 +188,14 @@ class RunDir:
                 info = info if isinstance(info, dict) else {}
             except (ValueError, UnicodeDecodeError):
                 info = {}
-            pid, host = info.get("pid"), info.get("host")
-            if not flock_free:
+            pid, here = info.get("pid"), info.get("host") == socket.gethostname()
+            alive = here and isinstance(pid, int) and not isinstance(pid, bool) and _pid_alive(pid)
+            if not flock_free or alive:
                 raise RunLockedError(f"{self.path}: another process writes this run ({_holder(info)}); "
                                      "wait for it to end, or use another --out")
-            if host != socket.gethostname():
+            if not here:
                 raise RunLockedError(f"{lock}: locked by {_holder(info)}, another host, which cannot be checked "
                                      f"from here; if that process is gone, remove {lock}")
-            if isinstance(pid, int) and not isinstance(pid, bool) and _pid_alive(pid):
-                raise RunLockedError(f"{self.path}: another process writes this run ({_holder(info)}); "
-                                     "wait for it to end, or use another --out")
             # Dead writer. Unlink only the file we checked (it may have been replaced meanwhile).
             with contextlib.suppress(FileNotFoundError):
                 if os.stat(lock).st_ino == os.fstat(fd).st_ino:
@@ -232,8 +230,8 @@ class RunDir:
         if not names:
             return "empty"
         try:
-            d = json.loads((self / "config.json").read_text(encoding="utf-8"))
-        except (OSError, ValueError, RecursionError):
+            d = json_loads((self / "config.json").read_text(encoding="utf-8"))
+        except (OSError, ValueError):
             return "foreign"
         ours = isinstance(d, dict) and isinstance(d.get("config"), dict) and isinstance(d.get("sources"), dict)
         return "run" if ours else "foreign"

@@ -88,17 +88,23 @@ def kind_mismatch(expected, got, where: str = "") -> str | None:
     return None
 
 
-def load_agent(run: RunDir, agent, state: dict) -> None:
-    """agent.load_state_dict(state["agent"]), a mismatch (another config's sizes, a value of
-    another kind than the agent saves there) reported as RunDirError naming the checkpoint."""
-    bad = kind_mismatch(agent.state_dict(), state["agent"], "agent")
+def _load_checked(run: RunDir, target, state: dict, where: str = "") -> None:
+    """target.load_state_dict(state), a mismatch (another config's sizes, a value of another
+    kind than `target` saves there) reported as RunDirError naming the checkpoint."""
+    ck = run / "checkpoint.pt"
+    bad = kind_mismatch(target.state_dict(), state, where)
     if bad:
-        raise RunDirError(f"{run / 'checkpoint.pt'}: {bad} (a corrupt checkpoint)")
+        raise RunDirError(f"{ck}: {bad} (a corrupt checkpoint)")
     try:
-        agent.load_state_dict(state["agent"])
+        target.load_state_dict(state)
     except (KeyError, IndexError, TypeError, ValueError, RuntimeError, AttributeError) as e:
         why = str(e).splitlines()[0][:160] if str(e) else type(e).__name__
-        raise RunDirError(f"{run / 'checkpoint.pt'}: does not fit the agent of {run / 'config.json'} ({why})") from None
+        raise RunDirError(f"{ck}: does not fit the agent of {run / 'config.json'} ({why})") from None
+
+
+def load_agent(run: RunDir, agent, state: dict) -> None:
+    """agent.load_state_dict(state["agent"]), checked as `_load_checked` says."""
+    _load_checked(run, agent, state["agent"], "agent")
 
 
 class RunFinished(RunDirError):
@@ -233,7 +239,6 @@ class Trainer:
         run = out if isinstance(out, RunDir) else RunDir(out)
         cfg = run.read_config()
         state = read_checkpoint(run, cfg)
-        ck = run / "checkpoint.pt"
         bad = sorted(set(overrides or {}) - RESUME_KEYS)
         if bad:
             raise ConfigError(f"{', '.join(bad)} cannot change on --resume (only {', '.join(sorted(RESUME_KEYS))} "
@@ -245,15 +250,7 @@ class Trainer:
         if state["step"] >= cfg.run.steps:
             raise RunFinished(run.path, state["step"], cfg.run.steps)
         tr = cls(cfg, run, progress)
-        bad = kind_mismatch(tr.state_dict(), state)
-        if bad:
-            raise RunDirError(f"{ck}: {bad} (a corrupt checkpoint); it cannot be resumed")
-        try:
-            tr.load_state_dict(state)
-        except (KeyError, IndexError, TypeError, ValueError, RuntimeError) as e:
-            why = str(e).splitlines()[0][:160] if str(e) else type(e).__name__
-            raise RunDirError(f"{ck}: does not fit the agent of {run / 'config.json'} ({why}); "
-                              "it cannot be resumed") from None
+        _load_checked(run, tr, state)
         return tr
 
     def state_dict(self) -> dict:
