@@ -1,19 +1,21 @@
 """Writing files atomically: a reader never sees a half-written file, and a crash leaves the old
 one in place (write a temporary file in the same folder, fsync, rename over the target). Reading
 files a user hands in: `read_maybe_gzipped` (a `.gz` file is read through gzip, as VNN-COMP
-publishes its benchmarks), `json_loads` (any nesting is bad input, never a crash) and
+publishes its benchmarks), `read_user_text` (a text file, every failure one clear error), `json_loads` (any nesting is bad input, never a crash) and
 `find_bool` (a boolean where a number belongs)."""
 
 from __future__ import annotations
 
 import gzip
+import io
 import json
 import os
 import tempfile
 import zlib
 from pathlib import Path
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "read_maybe_gzipped", "json_loads", "find_bool"]
+__all__ = ["atomic_write_bytes", "atomic_write_text", "read_maybe_gzipped", "read_user_text", "json_loads",
+           "find_bool"]
 
 
 def _mode_for(path: Path) -> int:
@@ -61,6 +63,28 @@ def read_maybe_gzipped(path: str | os.PathLike) -> bytes:
         return gzip.decompress(data)
     except (EOFError, zlib.error, gzip.BadGzipFile) as e:
         raise gzip.BadGzipFile(f"not a readable gzip file ({e})") from None
+
+
+def read_user_text(path: str | os.PathLike, what: str = "file", error: type[Exception] = ValueError,
+                   hint: str = "", gzipped: bool = False) -> str:
+    """The text (UTF-8, universal newlines) of a file a user named as their `what` ("instances
+    file", "box file"), read through gzip when `gzipped` and its name ends in `.gz`. Any failure
+    is `error` with a message that names the file and the problem, never a traceback: missing
+    ("no such {what}" and `hint`), a directory, not UTF-8 text, or unreadable (the system's
+    reason, or gzip's)."""
+    path = Path(path)
+    try:
+        if gzipped:
+            return io.TextIOWrapper(io.BytesIO(read_maybe_gzipped(path)), encoding="utf-8").read()
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise error(f"{path}: no such {what}{hint}") from None
+    except IsADirectoryError:
+        raise error(f"{path}: is a directory, not a {what}") from None
+    except UnicodeDecodeError:
+        raise error(f"{path}: not a text file (not UTF-8)") from None
+    except OSError as e:
+        raise error(f"{path}: cannot read ({e.strerror or e})") from None
 
 
 def json_loads(text: str):

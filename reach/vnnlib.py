@@ -26,18 +26,16 @@ Errors are `VnnlibError` with the file name and line number.
 from __future__ import annotations
 
 import gc
-import io
 import itertools
 import math
 import os
 import re
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
 
 from .box import Box
-from .files import read_maybe_gzipped
+from .files import read_user_text
 
 __all__ = ["VnnlibError", "VnnlibSpec", "read_vnnlib", "parse_vnnlib"]
 
@@ -324,16 +322,5 @@ def _parse(text: str, where: str) -> VnnlibSpec:
 
 def read_vnnlib(path: str | os.PathLike) -> VnnlibSpec:
     """Read a VNN-LIB file (gzipped if its name ends in `.gz`); errors name the file and line."""
-    path = Path(path)
-    try:
-        # universal newlines, as read_text reads a plain file
-        text = io.TextIOWrapper(io.BytesIO(read_maybe_gzipped(path)), encoding="utf-8").read()
-    except FileNotFoundError:
-        raise VnnlibError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise VnnlibError(f"{path}: is a directory, not a VNN-LIB file") from None
-    except UnicodeDecodeError:
-        raise VnnlibError(f"{path}: not a text file (not UTF-8)") from None
-    except OSError as e:
-        raise VnnlibError(f"{path}: cannot read ({e.strerror or e})") from None
+    text = read_user_text(path, "VNN-LIB file", VnnlibError, gzipped=True)
     return parse_vnnlib(text, str(path))

@@ -31,7 +31,8 @@ from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
-from reach.files import atomic_write_text
+from reach.files import atomic_write_text, read_user_text
+from reach.progress import Pacer, eta_text
 from reach.vnnlib import read_vnnlib
 
 from .decide import BAD_INPUT, Deadline, Decision, Options, decide, load_model, within
@@ -77,12 +78,7 @@ def read_instances(path) -> list[Instance]:
     """The instances of a VNN-COMP instances file. A line that is not `model,property,timeout`
     with a finite timeout > 0 is a BatchError naming the file and line; blank lines are skipped."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise BatchError(f"{path}: no such instances file") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise BatchError(f"{path}: cannot read the instances file ({getattr(e, 'strerror', None) or e})") from None
+    text = read_user_text(path, "instances file", BatchError)
     out = []
     for n, cells in enumerate(csv.reader(io.StringIO(text)), start=1):
         cells = [c.strip() for c in cells]
@@ -166,50 +162,38 @@ class ResultsFile:
 
 # ---------------------------------------------------------------------------------------- progress
 class Progress:
-    """The progress line on stderr, after `star train`'s: on a terminal one live line rewritten
-    with "\\r" at most once a second, anywhere else (a file, a pipe, a CI log) a plain line every
-    `every_s` seconds. `stream` and `clock` are there for tests."""
+    """The progress line on stderr, paced as `star train`'s (reach.progress.Pacer): on a terminal
+    one live line rewritten with "\\r" at most once a second, anywhere else (a file, a pipe, a CI
+    log) a plain line every `every_s` seconds. `stream` and `clock` are there for tests."""
 
     def __init__(self, total: int, enabled: bool = True, every_s: float = 10.0, stream=None,
                  clock=time.perf_counter):
-        self.total, self.enabled, self.every_s, self._stream, self.clock = total, enabled, every_s, stream, clock
-        self.t0 = self.t_last = clock()
-        self.live = False
+        self.total, self.enabled = total, enabled
+        self.pacer = Pacer(every_s, stream, clock)
+        self.t0 = clock()
+        self.pacer.restart(self.t0)
 
     @property
     def stream(self):
-        return self._stream if self._stream is not None else sys.stderr
-
-    def _tty(self) -> bool:
-        isatty = getattr(self.stream, "isatty", None)
-        return bool(isatty and isatty())
+        return self.pacer.stream
 
     def __call__(self, done: int, counts: dict[str, int], current: str = "", force: bool = False) -> None:
         if not self.enabled:
             return
-        now, tty = self.clock(), self._tty()
-        if now - self.t_last < (1.0 if tty else self.every_s) and not force:
+        now = self.pacer.clock()
+        if not self.pacer.due(force, now):
             return
-        self.t_last = now
         elapsed = now - self.t0
         eta = elapsed / done * (self.total - done) if done else math.inf
         tally = "  ".join(f"{v} {counts.get(v, 0)}" for v in ROW_VERDICTS)
-        line = f"{done:>5d}/{self.total} instances  {tally}  elapsed {_hms(elapsed)}  ETA {_hms(eta)}"
+        line = f"{done:>5d}/{self.total} instances  {tally}  elapsed {eta_text(elapsed)}  ETA {eta_text(eta)}"
         if current:
             line += f"  now {current}"
-        self.stream.write(f"\r{line}   " if tty else f"{line}\n")
-        self.live = tty
-        self.stream.flush()
+        self.pacer.write_line(line)
 
     def close(self) -> None:
-        if self.enabled and self.live:
-            self.stream.write("\n")
-            self.stream.flush()
-        self.live = False
-
-
-def _hms(s: float) -> str:
-    return "?" if not math.isfinite(s) else time.strftime("%H:%M:%S", time.gmtime(s))
+        if self.enabled:
+            self.pacer.end_line()
 
 
 # ---------------------------------------------------------------------------------------- the batch

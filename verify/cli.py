@@ -439,19 +439,14 @@ def _load_network(path: str):
 def _parse_box(spec: str, n: int):
     """--box: a JSON file or inline JSON, either {"lower": [...], "upper": [...]} or [[lo, hi], ...]."""
     from reach import Box
-    from reach.files import json_loads
+    from reach.files import json_loads, read_user_text
 
     p = Path(spec)
     where = spec if len(spec) < 60 else spec[:57] + "..."
     text = spec
     if not spec.lstrip().startswith(("{", "[")):
         where = str(p)
-        try:
-            text = p.read_text(encoding="utf-8")
-        except FileNotFoundError:
-            raise InputError(f"{p}: no such box file (give a JSON file or inline JSON)") from None
-        except (OSError, UnicodeDecodeError) as e:
-            raise InputError(f"{p}: cannot read the box file ({type(e).__name__})") from None
+        text = read_user_text(p, "box file", InputError, hint=" (give a JSON file or inline JSON)")
     try:
         d = json_loads(text)
     except json.JSONDecodeError as e:

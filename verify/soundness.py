@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 
 from reach import Affine, Box, Network
-from reach.files import atomic_write_text, find_bool, json_loads
+from reach.files import atomic_write_text, find_bool, json_loads, read_user_text
 
 __all__ = ["campaign", "save_cases", "load_cases", "replay"]
 
@@ -76,14 +76,11 @@ def save_cases(path: str | Path, cases: list[dict]) -> None:
 def load_cases(path: str | Path) -> list[dict]:
     """Cases from a file written by `save_cases`; ValueError with the problem otherwise."""
     path = Path(path)
+    text = read_user_text(path, "soundness case file")
     try:
-        d = json_loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ValueError(f"{path}: no such file") from None
+        d = json_loads(text)
     except json.JSONDecodeError as e:
         raise ValueError(f"{path}: not a soundness case file (not valid JSON: {e.msg})") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise ValueError(f"{path}: not a soundness case file ({type(e).__name__})") from None
     if not isinstance(d, dict) or d.get("format") != "verify.soundness" or not isinstance(d.get("cases"), list):
         raise ValueError(f"{path}: not a soundness case file (expected format 'verify.soundness')")
     return d["cases"]

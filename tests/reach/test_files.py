@@ -5,7 +5,7 @@ import os
 
 import pytest
 
-from reach.files import atomic_write_text, read_maybe_gzipped
+from reach.files import atomic_write_text, read_maybe_gzipped, read_user_text
 
 
 def test_an_atomic_write_has_the_permissions_of_a_plain_write_and_keeps_a_replaced_files(tmp_path):
@@ -40,3 +40,23 @@ def test_a_failed_write_leaves_the_old_file_and_no_temporary_file(tmp_path):
     with pytest.raises(TypeError):
         atomic_write_bytes(p, "not bytes")  # type: ignore[arg-type]
     assert p.read_text() == "old" and [q.name for q in tmp_path.iterdir()] == ["a.txt"]
+
+
+def test_read_user_text_names_the_file_and_the_problem(tmp_path):
+    class Bad(Exception):
+        pass
+
+    with pytest.raises(Bad, match=r"none.csv: no such instances file \(give one\)$"):
+        read_user_text(tmp_path / "none.csv", "instances file", Bad, hint=" (give one)")
+    with pytest.raises(Bad, match="is a directory, not a box file"):
+        read_user_text(tmp_path, "box file", Bad)
+    (tmp_path / "bin.txt").write_bytes(b"\xff\xfe\x00\x81")
+    with pytest.raises(ValueError, match=r"bin.txt: not a text file \(not UTF-8\)"):
+        read_user_text(tmp_path / "bin.txt")
+    (tmp_path / "a.txt.gz").write_bytes(gzip.compress(b"one\r\ntwo\n"))
+    assert read_user_text(tmp_path / "a.txt.gz", gzipped=True) == "one\ntwo\n"  # universal newlines
+    with pytest.raises(ValueError, match="not a text file"):  # without gzipped=True the bytes are read as they are
+        read_user_text(tmp_path / "a.txt.gz")
+    (tmp_path / "b.gz").write_bytes(b"not gzip")
+    with pytest.raises(ValueError, match=r"b.gz: cannot read \(not a readable gzip file"):
+        read_user_text(tmp_path / "b.gz", gzipped=True)

@@ -73,7 +73,7 @@ def test_unbounded_input_is_an_error():
 
 
 def test_missing_and_binary_files(tmp_path):
-    with pytest.raises(VnnlibError, match="no such file"):
+    with pytest.raises(VnnlibError, match="none.vnnlib: no such VNN-LIB file"):
         read_vnnlib(tmp_path / "none.vnnlib")
     p = tmp_path / "bin.vnnlib"
     p.write_bytes(b"\xff\xfe\x00\x81")
