@@ -24,10 +24,12 @@ import json
 import math
 import sys
 import time
+import traceback
 from dataclasses import dataclass
 from pathlib import Path
 
 EXIT_HOLDS, EXIT_VIOLATED, EXIT_UNKNOWN, EXIT_BAD_INPUT = 0, 1, 2, 3
+EXIT_INTERNAL = 4  # a bug: never Python's own 1 for an uncaught exception, which would read as "violated"
 _EXIT = {"holds": EXIT_HOLDS, "unsat": EXIT_HOLDS, "violated": EXIT_VIOLATED, "sat": EXIT_VIOLATED}
 
 
@@ -713,7 +715,10 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except Exception as e:
         if not isinstance(e, _bad_input_types()):
-            raise
+            traceback.print_exc(file=sys.stderr)
+            print(f"verify: internal error ({type(e).__name__}): a bug in verify, not a verdict; "
+                  "please report it with the traceback above", file=sys.stderr)
+            return EXIT_INTERNAL
         print(f"verify: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
 

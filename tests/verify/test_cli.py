@@ -259,3 +259,19 @@ def test_usage_errors_exit_3_and_unknown_domain_lists_the_choices(run_dir):
     r = verify_cli("pair", run_dir, "--from", 0, "--to", 7)
     bad_input(r, "no partition 7")
     bad_input(verify_cli("audit", run_dir / "nowhere"), "nowhere", "no such run directory")
+
+
+def test_a_bug_exits_4_with_its_traceback_never_1_which_reads_as_violated(monkeypatch, capsys):
+    import verify.cli as cli
+
+    def broken(args):
+        raise RuntimeError("planted bug")
+
+    parser = cli.build_parser()
+    monkeypatch.setattr(cli, "build_parser", lambda: parser)
+    for action in parser._subparsers._group_actions[0].choices.values():
+        action.set_defaults(fn=broken)
+    assert main(["bounds", "m.pt", "--box", "[[0, 1]]"]) == cli.EXIT_INTERNAL == 4
+    err = capsys.readouterr().err
+    assert "Traceback" in err and "RuntimeError: planted bug" in err
+    assert err.strip().splitlines()[-1].startswith("verify: internal error (RuntimeError): a bug in verify, not a verdict")
