@@ -171,6 +171,34 @@ class _Workspace:
         return any(t.data_ptr() == b.data_ptr() for b in self.bufs)
 
 
+_SHARED_STEP_MIN = 16  # boxes from which a chain's shared first step is one product (_shared_relu_step)
+
+
+def _shared_relu_step(P: torch.Tensor, N: torch.Tensor, relax: ReluRelaxation, W: torch.Tensor,
+                      out: torch.Tensor | None) -> torch.Tensor:
+    """`M W` for rows shared by the batch, Lambda = P + N (2R, n) with P >= 0 >= N, through a ReLU
+    layer: M = P diag(lambda_b) + N diag(alpha_b) differs per box b only by the slopes, so
+    (M W)[b, r, j] = sum_i lambda_bi (P_ri W_ij) + alpha_bi (N_ri W_ij) is one product of the
+    slopes [lambda, alpha] (B, 2n) with the shared Q = [P^T * W; N^T * W] (2n, 2R n_in), instead of
+    forming M (B, 2R, n), which costs three passes over the batch's largest tensor.
+    Rounding: for each (r, i) at most one of P_ri, N_ri is nonzero, and a zero term is an exact
+    zero in any order of summation (x + 0 = x, fma(a, 0, c) = c), so each coefficient is a sum of
+    at most n products of two roundings each (Q's and the slope's): within gamma_{n+1} A |W| of
+    the exact M W, A = |M|. DeepPoly._subst_error charges G A |W| m for this step with
+    G = (gamma_n + gamma_3)(1 + gamma_3) >= gamma_{n+1} (for (n + 1) u < 1/2), and the u A zmax
+    it charges for M's own rounding is not needed here: the bound stays sound."""
+    n, n_in = W.shape
+    R2 = P.shape[0]
+    Wt = W.unsqueeze(1)  # (n, 1, n_in)
+    Q = torch.cat([P.t().unsqueeze(-1) * Wt, N.t().unsqueeze(-1) * Wt], dim=0)  # (2n, 2R, n_in)
+    S = torch.cat([relax.upper_slope, relax.lower_slope], dim=1)  # (B, 2n)
+    Qv = Q.view(2 * n, R2 * n_in)
+    if out is None:
+        return torch.mm(S, Qv).view(-1, R2, n_in)
+    torch.mm(S, Qv, out=out.view(S.shape[0], R2 * n_in))
+    return out
+
+
 def _matmul(M: torch.Tensor, W: torch.Tensor, out: torch.Tensor | None) -> torch.Tensor:
     """M (..., n) @ W (n, m) as one matrix product over M's rows, into `out` if given."""
     rows = M.view(-1, M.shape[-1])
@@ -350,10 +378,15 @@ class DeepPoly(Domain):
                 relax = layer.relaxation
                 if scores is not None:  # P's rows R.. are the negated rows: their upper = -lower bound
                     scores.append((P.narrow(-2, R2 // 2, R2 // 2) * relax.upper_intercept.unsqueeze(1)).sum(dim=-2))
+                split_terms = lagrange is not None and lagrange[i] is not None
+                if lam.dim() == 2 and B >= _SHARED_STEP_MIN and not split_terms:
+                    # rows shared by the batch: M W in one product, M never formed (_shared_relu_step)
+                    lam = _shared_relu_step(P, N, relax, q.W, ws.take((B, R2, q.n_in), P, N))
+                    continue
                 # (B, 2R, n_{i+1}); lam is dead, its buffer takes M
                 M = torch.mul(P, relax.upper_slope.unsqueeze(1), out=ws.take((B, R2, q.n_out), P, N))
                 M.addcmul_(N, relax.lower_slope.unsqueeze(1))  # adds an exact 0 wherever P is nonzero
-                if lagrange is not None and lagrange[i] is not None:
+                if split_terms:
                     a = self._add_lagrange(M, a, lagrange[i], layer, q)
             else:
                 M = lam

@@ -149,3 +149,24 @@ def test_deeppoly_linear_bounds_hold_at_zero_width_boxes(dtype):
                 if not ((lo <= y).all() and (y <= up).all()):
                     bad.append((seed, widths, opts, float(torch.minimum(up - y, y - lo).min())))
     assert not bad, bad[:5]
+
+
+def test_deeppoly_shared_first_step_is_m_times_w():
+    """DeepPoly's first chain step for rows shared by a batch (reach.domains.deeppoly.
+    _shared_relu_step) computes M W = (P diag(lambda) + N diag(alpha)) W without forming M:
+    the same matrix as the explicit product, and each box's slopes used for its own rows only."""
+    from reach.domains.deeppoly import ReluRelaxation, _shared_relu_step
+
+    g = torch.Generator().manual_seed(5)
+    lam = torch.randn(12, 9, generator=g, dtype=torch.float64)
+    P, N = lam.clamp(min=0), lam.clamp(max=0)
+    W = torch.randn(9, 4, generator=g, dtype=torch.float64)
+    su = torch.rand(20, 9, generator=g, dtype=torch.float64)
+    sl = (torch.rand(20, 9, generator=g) > 0.5).to(torch.float64)
+    relax = ReluRelaxation(su, torch.zeros_like(su), sl)
+    explicit = (P * su.unsqueeze(1) + N * sl.unsqueeze(1)) @ W
+    assert torch.allclose(_shared_relu_step(P, N, relax, W, None), explicit, rtol=1e-13, atol=1e-13)
+    out = torch.empty(20, 12, 4, dtype=torch.float64)
+    assert _shared_relu_step(P, N, relax, W, out) is out and torch.allclose(out, explicit, rtol=1e-13, atol=1e-13)
+    swapped = relax._replace(upper_slope=sl, lower_slope=su)  # a planted bug is visible
+    assert not torch.allclose(_shared_relu_step(P, N, swapped, W, None), explicit, rtol=1e-6, atol=1e-6)
