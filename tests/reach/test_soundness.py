@@ -170,3 +170,23 @@ def test_deeppoly_shared_first_step_is_m_times_w():
     assert _shared_relu_step(P, N, relax, W, out) is out and torch.allclose(out, explicit, rtol=1e-13, atol=1e-13)
     swapped = relax._replace(upper_slope=sl, lower_slope=su)  # a planted bug is visible
     assert not torch.allclose(_shared_relu_step(P, N, swapped, W, None), explicit, rtol=1e-6, atol=1e-6)
+
+
+@settings(max_examples=examples(300))
+@given(network_and_box(max_depth=4, max_width=64))
+def test_deeppoly_is_sound_on_random_networks_in_batches(case):
+    """Batches of 16 boxes or more take DeepPoly's shared first step (_shared_relu_step), which
+    single boxes never do: the case's box, in a batch with 19 of its sub-boxes, is checked against
+    its sampled, vertex and gradient-searched points, in float32 and float64."""
+    net, box = case
+    lo, hi = box.lower.reshape(-1), box.upper.reshape(-1)
+    g = torch.Generator().manual_seed(3)
+    a = lo + (hi - lo) * torch.rand(19, lo.numel(), generator=g, dtype=lo.dtype)
+    b = lo + (hi - lo) * torch.rand(19, lo.numel(), generator=g, dtype=lo.dtype)
+    batch = Box(torch.cat([lo[None], torch.minimum(a, b)]), torch.cat([hi[None], torch.maximum(a, b)]))
+    found = candidate_points(net, Box(lo, hi), samples=48, pgd_starts=2, pgd_steps=8, seed=0)
+    pts = torch.cat(list(found.values()))
+    for dtype in (torch.float64, torch.float32):
+        out = bounds(net, batch, "deeppoly", dtype=dtype)
+        for y in (net(pts), net(pts.float()).double()):
+            assert (y >= out.lower[0]).all() and (y <= out.upper[0]).all(), dtype
