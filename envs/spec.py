@@ -26,6 +26,8 @@ class OracleSpec:
     high: np.ndarray  # (d,)
     subgoal_scale: np.ndarray  # (d,) the Tutor's subgoal range per psi dim (reference code)
     initial_boxes: tuple[tuple[tuple[float, ...], tuple[float, ...]], ...]  # (low, high) each
+    initial_cuts: tuple[tuple[float, ...], ...]  # per psi dim its cut points, ends included: the
+                                                 # boxes above are their product grid
     goal_dim: int  # achieved goal = obs[..., :goal_dim]
     eval_goal: np.ndarray  # (goal_dim,) the fixed evaluation goal
     success_radius: float
@@ -61,6 +63,7 @@ def _spec(env_id, indices, names, splits, subgoal_scale, eval_goal, train_box):
     return OracleSpec(
         env_id=env_id, indices=tuple(indices), names=tuple(names), low=low, high=high,
         subgoal_scale=np.asarray(subgoal_scale, dtype=float), initial_boxes=_grid_boxes(splits),
+        initial_cuts=tuple(tuple(float(c) for c in s) for s in splits),
         goal_dim=goal_dim, eval_goal=np.asarray(eval_goal, dtype=float),
         success_radius=SUCCESS_RADIUS, max_episode_steps=MAX_EPISODE_STEPS,
         train_goal_low=train_low, train_goal_high=train_high,
@@ -72,8 +75,13 @@ def _spec(env_id, indices, names, splits, subgoal_scale, eval_goal, train_box):
 _XY = [[-4.0, 8.0, 20.0], [-4.0, 8.0, 20.0]]
 _MAZE_TRAIN = ((-4.0, -4.0), (20.0, 20.0))
 _MAZE_GOAL = (0.0, 16.0)
-# Fall: start platform / pit / far platform along y; z cut at 3 between fallen and on-platform.
-_FALL = [[-4.0, 12.0], [-4.0, 12.0, 20.0, 28.0], [0.0, 3.0, 6.0]]
+# Fall: start platform / pit / far platform along y (cut at the pit's edges 12 and 20), the start
+# column / the block's column along x (cut at their boundary 4), and z cut at 3 between fallen and
+# on-platform: 12 boxes. Without the x cut (6 boxes, `commander.initial_cuts="x=-4,12"`) the
+# platform-level box over the pit, [-4, 12] x [12, 20] x [3, 6], has its centre (4, 16, 4.5) on
+# the left edge of the bridge the sunk block makes (x 4.04 to 11.96): the Tutor, rewarded by the
+# distance to that centre, is drawn to a point half a step from the pit (docs/results.md).
+_FALL = [[-4.0, 4.0, 12.0], [-4.0, 12.0, 20.0, 28.0], [0.0, 3.0, 6.0]]
 _FALL_GOAL = (0.0, 27.0, 4.5)
 _UNIT = [-1.0, 1.0]
 

@@ -98,6 +98,8 @@ class CommanderConfig:
     goal_box_target: str = "goal"     # the goal's box as target: "goal": the Tutor (GARA's Controller) is
                                       # sent to g* +- 1 inside it (code) | "centre": its centre (paper Sec. 3.1)
     buffer_size: int = 100_000        # the Commander's transitions, which train F_k
+    initial_cuts: str = ""            # the initial partition's grid per psi dim, e.g. "x=-4,4,12; y=-4,8,20"
+                                      # (ends = the psi box's); "": the env's own (envs/spec.py)
 
 
 @dataclass
@@ -342,6 +344,7 @@ RULES: dict[type, dict[str, Rule]] = {
         "restrict_exploration": FLAG, "restrict_greedy": FLAG, "avoid_no_reach": FLAG,
         "self_target": OneOf(("goal_box", "always")), "goal_box_target": OneOf(("goal", "centre")),
         "buffer_size": COUNT,
+        "initial_cuts": Matches(r"[^\n]*", "NAME=c0,c1,...; NAME=... (checked against the env's psi box)"),
     },
     ForwardModelConfig: {
         "hidden": LAYERS, "lr": POSITIVE, "batch_size": COUNT, "epochs": COUNT, "min_updates": COUNT0,
@@ -497,6 +500,13 @@ class Config:
             if not holds(*values):
                 given = " and ".join(f"{k!r} = {v!r}" for k, v in zip(keys, values))
                 raise ConfigError(f"config keys {given}: {rule}")
+        if self.commander.initial_cuts.strip():  # read against the env's psi box (names, ends)
+            import envs
+            from .partition import PartitionError, parse_cuts
+            try:
+                parse_cuts(self.commander.initial_cuts, envs.oracle(self.run.env_id))
+            except PartitionError as e:
+                raise ConfigError(f"config key 'commander.initial_cuts': {str(e).removeprefix('initial cuts: ')}") from None
         return self
 
     def sources(self) -> dict[str, str]:
@@ -622,6 +632,7 @@ SOURCES: dict[str, str] = {
     "refine.split_mode": "paper Sec. 3.2 (reaching part and rest; merged as the code does)",
     "refine.min_support": "reference code", "refine.reanalyse": "reference code (each pair once)",
     "commander.buffer_size": "paper App. C.1",
+    "commander.initial_cuts": "ours (the env's grid, envs/spec.py; paper, Initialisation of the abstraction: visited vs unvisited)",
     "forward_model.hidden": "paper App. C.3", "forward_model.lr": T2,
     "forward_model.batch_size": T2, "forward_model.epochs": T2, "forward_model.min_pair_steps": T2,
     "forward_model.min_updates": "ours (0: the paper's epochs alone)",

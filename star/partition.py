@@ -11,15 +11,52 @@ the other boxes never change, which is what the Q-table transfer relies on. Each
 from __future__ import annotations
 
 import json
+from itertools import product
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Partition", "PartitionError"]
+__all__ = ["Partition", "PartitionError", "parse_cuts"]
 
 
 class PartitionError(ValueError):
     pass
+
+
+def parse_cuts(text: str, spec) -> tuple[tuple[float, ...], ...]:
+    """The initial grid's cut points per psi dimension: `spec.initial_cuts` (an `envs.OracleSpec`)
+    with the dimensions that `text` names replaced, e.g. "x=-4,12; y=-4,12,20,28" (ends included;
+    they must be the psi box's, `spec.low` and `spec.high`, so that the grid covers it). "" keeps
+    every dimension's. PartitionError naming the part of `text` that is wrong."""
+    cuts = {name: c for name, c in zip(spec.names, spec.initial_cuts)}
+    low = dict(zip(spec.names, spec.low.tolist()))
+    high = dict(zip(spec.names, spec.high.tolist()))
+    seen = set()
+    for part in (p.strip() for p in text.split(";")):
+        if not part:
+            continue
+        name, eq, values = (x.strip() for x in part.partition("="))
+        if not eq:
+            raise PartitionError(f"initial cuts: {part!r} is not NAME=c0,c1,...; e.g. "
+                                 f"{spec.names[0]}={','.join(f'{c:g}' for c in spec.initial_cuts[0])}")
+        if name not in cuts:
+            raise PartitionError(f"initial cuts: {part!r}: {name!r} is not a psi dimension of {spec.env_id}; "
+                                 f"its dimensions: {', '.join(spec.names)}")
+        if name in seen:
+            raise PartitionError(f"initial cuts: {part!r}: {name!r} is given twice")
+        seen.add(name)
+        try:
+            c = tuple(float(v) for v in values.split(","))
+        except ValueError:
+            raise PartitionError(f"initial cuts: {name}={values!r}: not a list of numbers") from None
+        if len(c) < 2 or not all(a < b for a, b in zip(c, c[1:])) or not all(map(np.isfinite, c)):
+            raise PartitionError(f"initial cuts: {name}={values!r}: expected two or more finite, "
+                                 "increasing numbers")
+        if c[0] != low[name] or c[-1] != high[name]:
+            raise PartitionError(f"initial cuts: {name}={values!r} must start at {low[name]:g} and end at "
+                                 f"{high[name]:g} (the psi box of {spec.env_id}), so that the boxes cover it")
+        cuts[name] = c
+    return tuple(cuts[n] for n in spec.names)
 
 
 class Partition:
@@ -33,10 +70,16 @@ class Partition:
         self.next_uid = int(self.uids.max()) + 1 if len(self.uids) else 0
 
     @classmethod
-    def from_oracle(cls, spec) -> "Partition":
-        """The initial partition of an `envs.OracleSpec` (its `initial_boxes`)."""
-        lo = np.array([b[0] for b in spec.initial_boxes])
-        hi = np.array([b[1] for b in spec.initial_boxes])
+    def from_oracle(cls, spec, cuts: str = "") -> "Partition":
+        """The initial partition of an `envs.OracleSpec`: its `initial_boxes`, or with `cuts`
+        (`parse_cuts`) the grid of those cut points."""
+        if cuts.strip():  # the product grid, the last dimension fastest (as the spec's own boxes)
+            cells = list(product(*[list(zip(c[:-1], c[1:])) for c in parse_cuts(cuts, spec)]))
+            lo = np.array([[a for a, _ in cell] for cell in cells])
+            hi = np.array([[b for _, b in cell] for cell in cells])
+        else:
+            lo = np.array([b[0] for b in spec.initial_boxes])
+            hi = np.array([b[1] for b in spec.initial_boxes])
         p = cls(spec.low, spec.high, lo, hi, spec.names)
         p.check()
         return p

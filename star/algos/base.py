@@ -64,7 +64,7 @@ class HierarchicalAgent:
         self.controller = Controller(self.obs_dim, self.psi_idx, self.act_dim, max_action, cfg.controller, seed,
                                      self.device)
         if self.use_commander:
-            self.partition = Partition.from_oracle(self.spec)
+            self.partition = Partition.from_oracle(self.spec, cfg.commander.initial_cuts)
             self.commander = Commander(len(self.partition), cfg.commander, seed)
             self.store = TransitionStore(cfg.commander.buffer_size, self.d)
             self.fm = ForwardModel(self.spec.low, self.spec.high, cfg.forward_model, seed)

@@ -1,7 +1,8 @@
 """Where the Tutor (GARA's Controller) is sent when the Commander targets the task goal's box.
 
-On Ant Fall the goal (0, 27, 4.5) lies in the box [-4, 12] x [20, 28] x [3, 6], whose centre is
-(4, 24, 4.5): 5.0 from g*, and success needs a distance under 5. With the default
+On Ant Fall's six-box layout (`commander.initial_cuts="x=-4,12"`, the default before the x cut at
+the block's column) the goal (0, 27, 4.5) lies in the box [-4, 12] x [20, 28] x [3, 6], whose
+centre is (4, 24, 4.5): 5.0 from g*, and success needs a distance under 5. With the default
 `commander.goal_box_target = "goal"` (reference code) the levels below are sent to g* +- 1 inside
 the box. Before, they were always sent to the box's centre (kept as the option "centre").
 """
@@ -14,7 +15,7 @@ from star.config import Config
 
 
 def _first_decision(algo, env_id="PointFall-v0", **over):
-    cfg = Config.for_env(env_id, algo).override(over)
+    cfg = Config.for_env(env_id, algo).override({"commander.initial_cuts": "x=-4,12", **over})
     env = gym.make(env_id, goal_mode="eval")
     agent = make_agent(algo, cfg, env)
     obs, info = env.reset(seed=0)

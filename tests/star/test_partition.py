@@ -80,3 +80,61 @@ def test_distance_to_a_goal_of_fewer_coordinates():
     p = Partition([0, 0, 0], [4, 4, 4], [[0, 0, 0], [2, 0, 0]], [[2, 4, 4], [4, 4, 4]])
     assert np.allclose(p.distance_to([3.0, 5.0]), [np.hypot(1, 1), 1.0])  # over x, y only
     assert np.allclose(p.distance_to([3.0, 5.0, 2.0]), [np.hypot(1, 1), 1.0])
+
+
+# ----------------------------------------------------------------------------- initial cuts
+def test_initial_cuts_replace_the_named_dimensions_only():
+    spec = envs.oracle("PointFall-v0")
+    default = Partition.from_oracle(spec)
+    same = Partition.from_oracle(spec, "x=" + ",".join(f"{c:g}" for c in spec.initial_cuts[0]))
+    assert np.array_equal(default.lowers, same.lowers) and np.array_equal(default.uppers, same.uppers)
+    p = Partition.from_oracle(spec, " x = -4, 12 ;  y=-4,12,28 ")
+    p.check()
+    assert len(p) == 1 * 2 * 2  # x uncut, y cut at 12 only, z as the env cuts it (at 3)
+    assert sorted(set(p.uppers[:, 1].tolist())) == [12.0, 28.0]
+    assert sorted(set(p.lowers[:, 2].tolist())) == [0.0, 3.0]
+
+
+@pytest.mark.parametrize("text, message", [
+    ("q=0,1", "'q' is not a psi dimension of PointFall-v0; its dimensions: x, y, z"),
+    ("x", "'x' is not NAME=c0,c1"),
+    ("x=-4,12; x=-4,4,12", "'x' is given twice"),
+    ("x=-4", "two or more finite, increasing"),
+    ("x=-4,8,4,12", "two or more finite, increasing"),
+    ("x=-4,inf", "two or more finite, increasing"),
+    ("x=-4,a,12", "not a list of numbers"),
+    ("x=-3,12", "must start at -4 and end at 12"),
+])
+def test_bad_initial_cuts_are_named(text, message):
+    from star.partition import parse_cuts
+    with pytest.raises(PartitionError, match=message.replace("(", r"\(")):
+        parse_cuts(text, envs.oracle("PointFall-v0"))
+
+
+def test_fall_bridge_box_has_its_centre_on_the_bridge():
+    """The platform-level box over the pit that holds the bridge (the sunk block's footprint) has
+    its centre on the bridge, where the Tutor is sent: with Fall's x uncut it lay at x = 4, on
+    the bridge's edge (x from 4.04), half a step from falling into the pit."""
+    from envs import maze
+    for env_id in ("PointFall-v0", "AntFall-v0"):
+        spec = envs.oracle(env_id)
+        p = Partition.from_oracle(spec)
+        (bx0, by0), (bx1, by1) = maze.block_box(env_id)
+        (px0, py0), (px1, py1) = maze.pit_box(env_id)
+        c = p.centers()
+        over_pit = (c[:, 1] > py0) & (c[:, 1] < py1) & (c[:, 2] > 3)  # platform level, over the pit
+        holds_bridge = over_pit & (p.lowers[:, 0] < bx1) & (p.uppers[:, 0] > bx0)
+        assert holds_bridge.sum() == 1
+        centre = c[holds_bridge][0]
+        assert bx0 + 0.5 < centre[0] < bx1 - 0.5, (env_id, centre)
+
+
+def test_the_agent_starts_from_the_configured_cuts():
+    import gymnasium as gym
+    from star.algos import make_agent
+    from star.config import Config
+    env = gym.make("PointFall-v0")
+    for cuts, n in (("", 12), ("x=-4,12", 6), ("x=-4,0,4,8,12", 4 * 3 * 2), ("x=-4,0,4,8,12; z=0,6", 4 * 3 * 1)):
+        cfg = Config.for_env("PointFall-v0", "star").override({"commander.initial_cuts": cuts})
+        agent = make_agent("star", cfg, env)
+        assert len(agent.partition) == n and agent.commander.n == n, cuts
