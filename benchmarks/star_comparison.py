@@ -2,6 +2,7 @@
 the given folders (their log.csv and config.json), grouped by env x algo.
 
     python3 benchmarks/star_comparison.py runs/base80k runs/star80k [--audit] [--tag _80k]
+                                          [--stored benchmarks/results/star_comparison_80k.json:hiro,hrac,lesson]
 
 Per run: the mean success over the evaluations of the last 40% of the run ("late"), and over
 the middle 20% and the last 20% (a late collapse is the last 20% below the middle 20%); per
@@ -10,6 +11,11 @@ env x algo: the per-seed lates and their mean +- std. STAR's targets are checked
 every baseline on at least two tasks). With --audit, `verify history` runs on every STAR and
 GARA run and the final evaluation's condition-3 checks are counted (Definition 3: the fraction
 of the Commander's (start, target) transitions on its evaluation trajectories that hold).
+
+With --stored FILE:ALGOS, the runs of those algorithms are read from an earlier comparison's
+JSON (its per-run summaries, which keep every evaluation's success) instead of run folders: for
+baselines whose folders are not at hand. They count in the tables and the targets, are marked
+with the file they came from (a figure from older code), and are not drawn.
 
 Prints markdown tables; writes benchmarks/results/star_comparison{tag}.json and, through
 `star plot`, the learning curves of all runs (one column per env, mean +- std over seeds, one
@@ -53,8 +59,23 @@ def main(argv=None) -> int:
     ap.add_argument("--domain", default="deeppoly", help="domain of the audit (verify's default)")
     ap.add_argument("--tag", default="")
     ap.add_argument("--no-plot", action="store_true")
+    ap.add_argument("--stored", action="append", default=[], metavar="FILE:ALGOS",
+                    help="runs of ALGOS (comma-separated) from an earlier star_comparison JSON")
     a = ap.parse_args(argv)
     runs = [summarize(run) for r in a.roots for run in find_runs(r) if (run / "log.csv").exists()]
+    stored = []
+    for spec in a.stored:
+        path, _, algos = spec.rpartition(":")
+        if not path or not algos:
+            ap.error(f"--stored {spec!r}: expected FILE:ALGOS, e.g. benchmarks/results/star_comparison_80k.json:hiro,hrac")
+        try:
+            old = json.loads(Path(path).read_text())["runs"]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            ap.error(f"--stored {path}: not a star_comparison JSON ({type(e).__name__}: {e})")
+        keep = set(algos.split(","))
+        stored += [{**r, "stored_from": path} for r in old if r.get("algo") in keep]
+        print(f"stored: {sum(r.get('algo') in keep for r in old)} runs of {algos} from {path}", file=sys.stderr)
+    runs += stored
     for r in runs:
         if not r["complete"]:
             print(f"left out (still running or stopped early): {r['run']} at {r['steps']} steps", file=sys.stderr)
@@ -70,6 +91,9 @@ def main(argv=None) -> int:
     envs = sorted({e for e, _ in groups}, key=lambda e: list(TARGETS).index(e) if e in TARGETS else 99)
     table = {(g["env"], g["algo"]): (g["mean"], g["std"], g["late"]) for g in group(runs)}
     print(group_table(group(runs)))  # the table `star report` writes
+    for path in sorted({r["stored_from"] for r in stored}):
+        algos = sorted({r["algo"].upper() for r in stored if r["stored_from"] == path})
+        print(f"\n{', '.join(algos)}: stored runs from {path}, older code than these runs (docs/results.md names its commit)")
     print()
     print("| env | algo | seed | steps | boxes | analysed pairs | splits | final audit: cond. 3 held / violated / unknown |")
     print("|---|---|---|---|---|---|---|---|")
@@ -108,7 +132,7 @@ def main(argv=None) -> int:
                                "star_ahead_on": ahead}, indent=1))
     print(f"\nwrote {out}")
     if not a.no_plot:  # one figure, one column per env (the paper's Figure 2 layout), plus Figure 3 views
-        subprocess.run([sys.executable, "-m", "star", "plot", *[r["run"] for r in runs], "--out",
+        subprocess.run([sys.executable, "-m", "star", "plot", *[r["run"] for r in runs if "stored_from" not in r], "--out",
                         str(out.with_suffix(""))], cwd=ROOT, check=False)
     return 0
 
