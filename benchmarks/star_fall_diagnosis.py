@@ -46,8 +46,8 @@ def _count_training(every: int = 5000):
         return out
 
     def counted_reset(self, rng, idx, goal_mode):
-        if getattr(self, "_counted", False):
-            c = stats[clock["t"] // every * every]
+        if getattr(self, "_counted", False):  # an episode ending at step t (>= 1) counts in t - 1's bucket
+            c = stats[max(clock["t"] - 1, 0) // every * every]
             c["episodes"] += 1
             c["pushed"] += self._max_block > self.block_y0 + 0.5
             c["sunk"] += bool(self.dropped[0])
