@@ -387,14 +387,14 @@ def test_a_sweep_killed_after_its_first_run_finishes_only_the_missing_run_when_r
             time.sleep(0.1)
         else:
             pytest.fail(f"the sweep ended or stalled before the moment to kill it: {p.communicate()[1][-3000:]}")
-        kept_done = _listing(out / done)
-        mtimes = {f: (out / done / f).stat().st_mtime_ns for f in ("log.csv", "checkpoint.pt", "config.json")}
     finally:
-        try:
+        try:  # at once: on a quiet machine the other run takes its last 500 steps in well under a second
             os.killpg(p.pid, signal.SIGKILL)  # the sweep's session: driver, Ray and the run's worker
         except ProcessLookupError:
             pass
         p.communicate(timeout=60)
+    kept_done = _listing(out / done)  # a finished run: the kill left it as it was
+    mtimes = {f: (out / done / f).stat().st_mtime_ns for f in ("log.csv", "checkpoint.pt", "config.json")}
     ckpt_rows = RunDir(out / other).read_log()
     assert RunDir(out / other).last_logged_step() < 2000
 
