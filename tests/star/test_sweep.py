@@ -2,6 +2,7 @@
 numbers are the late success's mean and spread over seeds, star writes only into its own
 folders, and on a local Ray a sweep trains its runs, reports a failed one without stopping the
 others, and after being killed finishes only the runs that were missing."""
+import contextlib
 import io
 import json
 import math
@@ -388,10 +389,15 @@ def test_a_sweep_killed_after_its_first_run_finishes_only_the_missing_run_when_r
         else:
             pytest.fail(f"the sweep ended or stalled before the moment to kill it: {p.communicate()[1][-3000:]}")
     finally:
-        try:  # at once: on a quiet machine the other run takes its last 500 steps in well under a second
-            os.killpg(p.pid, signal.SIGKILL)  # the sweep's session: driver, Ray and the run's worker
-        except ProcessLookupError:
-            pass
+        # At once, and the worker that holds the other run's lock too: Ray starts its workers in
+        # sessions of their own, so killing the driver's leaves a worker that goes on training
+        # until it notices that Ray is gone; on a quiet machine it could finish the run first.
+        holder = None
+        with contextlib.suppress(OSError, ValueError, TypeError, KeyError):
+            holder = int(json.loads((out / other / ".lock").read_text())["pid"]) if other else None
+        for kill in (lambda: os.killpg(p.pid, signal.SIGKILL), lambda: holder and os.kill(holder, signal.SIGKILL)):
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                kill()
         p.communicate(timeout=60)
     kept_done = _listing(out / done)  # a finished run: the kill left it as it was
     mtimes = {f: (out / done / f).stat().st_mtime_ns for f in ("log.csv", "checkpoint.pt", "config.json")}
