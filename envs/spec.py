@@ -46,7 +46,7 @@ class OracleSpec:
         return np.asarray(obs)[..., : self.goal_dim]
 
 
-def _grid_boxes(splits: list[list[float]]) -> tuple:
+def grid_boxes(splits) -> tuple:
     """Disjoint boxes of the product grid given per-dimension cut points (ends included)."""
     intervals = [list(zip(s[:-1], s[1:])) for s in splits]
     return tuple(
@@ -62,7 +62,7 @@ def _spec(env_id, indices, names, splits, subgoal_scale, eval_goal, train_box):
     train_low, train_high = (None, None) if train_box is None else map(np.asarray, train_box)
     return OracleSpec(
         env_id=env_id, indices=tuple(indices), names=tuple(names), low=low, high=high,
-        subgoal_scale=np.asarray(subgoal_scale, dtype=float), initial_boxes=_grid_boxes(splits),
+        subgoal_scale=np.asarray(subgoal_scale, dtype=float), initial_boxes=grid_boxes(splits),
         initial_cuts=tuple(tuple(float(c) for c in s) for s in splits),
         goal_dim=goal_dim, eval_goal=np.asarray(eval_goal, dtype=float),
         success_radius=SUCCESS_RADIUS, max_episode_steps=MAX_EPISODE_STEPS,

@@ -11,10 +11,11 @@ the other boxes never change, which is what the Q-table transfer relies on. Each
 from __future__ import annotations
 
 import json
-from itertools import product
 from pathlib import Path
 
 import numpy as np
+
+from envs.spec import grid_boxes
 
 __all__ = ["Partition", "PartitionError", "parse_cuts"]
 
@@ -73,13 +74,9 @@ class Partition:
     def from_oracle(cls, spec, cuts: str = "") -> "Partition":
         """The initial partition of an `envs.OracleSpec`: its `initial_boxes`, or with `cuts`
         (`parse_cuts`) the grid of those cut points."""
-        if cuts.strip():  # the product grid, the last dimension fastest (as the spec's own boxes)
-            cells = list(product(*[list(zip(c[:-1], c[1:])) for c in parse_cuts(cuts, spec)]))
-            lo = np.array([[a for a, _ in cell] for cell in cells])
-            hi = np.array([[b for _, b in cell] for cell in cells])
-        else:
-            lo = np.array([b[0] for b in spec.initial_boxes])
-            hi = np.array([b[1] for b in spec.initial_boxes])
+        boxes = grid_boxes(parse_cuts(cuts, spec)) if cuts.strip() else spec.initial_boxes
+        lo = np.array([b[0] for b in boxes])
+        hi = np.array([b[1] for b in boxes])
         p = cls(spec.low, spec.high, lo, hi, spec.names)
         p.check()
         return p
