@@ -15,6 +15,11 @@ Which targets it may choose from box G_i (`candidates`), in order:
 - otherwise every box except those found unreachable (`avoid_no_reach`, ours);
 - with `unoccupied_targets="skip"` (ours), never a box that no decision has begun or ended in
   (the goal's box excepted): on PointFall the boxes under the platforms hold no reachable state.
+- with `revisit="avoid"` (ours), never a box the episode's trajectory has already left (`left`:
+  the boxes earlier decisions began in, the current one and the goal's box excepted): Definition
+  3's condition 2 asks that the goals of a trajectory be distinct, and a greedy 2-cycle between
+  two boxes (G_a -> G_b -> G_a ...) is what it rules out. The Q-learning bootstrap does not see
+  it (its candidates depend on the state alone).
 Greedy ties (siblings of a split share their column) go to the box nearest the task goal.
 
 What the analysis found is `known[i, j]`: +1 reach, -1 no reach, 0 not known. When a box is
@@ -58,8 +63,9 @@ class Commander:
         return goal_box if self.cfg.goal_conditioned else 0
 
     # ----------------------------------------------------------------------------- choosing
-    def candidates(self, start: int, goal_box: int, restrict: bool = True) -> np.ndarray:
-        """The targets allowed from `start` (see the module docstring); never empty."""
+    def candidates(self, start: int, goal_box: int, restrict: bool = True, left=()) -> np.ndarray:
+        """The targets allowed from `start` (see the module docstring); never empty. `left`: the
+        boxes this episode has left (only read with `revisit="avoid"`)."""
         ok = np.ones(self.n, bool)
         if self.cfg.self_target == "goal_box" and start != goal_box and self.n > 1:
             ok[start] = False
@@ -68,6 +74,11 @@ class Commander:
             seen[goal_box] = True
             if (ok & seen).any():
                 ok &= seen
+        if self.cfg.revisit == "avoid" and len(left):
+            fresh = ok.copy()
+            fresh[[b for b in left if b not in (start, goal_box)]] = False
+            if fresh.any():
+                ok = fresh
         row = self.known[start]
         if restrict:
             reach = ok & (row == REACH)
@@ -80,20 +91,20 @@ class Commander:
                 return np.flatnonzero(some)
         return np.flatnonzero(ok)
 
-    def greedy(self, start: int, goal_box: int, tiebreak=None) -> int:
+    def greedy(self, start: int, goal_box: int, tiebreak=None, left=()) -> int:
         """argmax of Q over the candidates; ties go to the smallest `tiebreak` (n,) value (the
         distance of each box to the task goal), then to the lowest index."""
-        cand = self.candidates(start, goal_box, self.cfg.restrict_greedy)
+        cand = self.candidates(start, goal_box, self.cfg.restrict_greedy, left)
         vals = self.q[start, self._g(goal_box), cand]
         best = cand[vals >= vals.max() - 1e-12 * max(1.0, abs(vals.max()))]
         if tiebreak is not None and len(best) > 1:
             best = best[np.asarray(tiebreak)[best] <= np.asarray(tiebreak)[best].min()]
         return int(best[0])
 
-    def select(self, start: int, goal_box: int, explore: bool = True, tiebreak=None) -> int:
+    def select(self, start: int, goal_box: int, explore: bool = True, tiebreak=None, left=()) -> int:
         if explore and self.rng.random() < self.epsilon:
-            return int(self.rng.choice(self.candidates(start, goal_box, self.cfg.restrict_exploration)))
-        return self.greedy(start, goal_box, tiebreak)
+            return int(self.rng.choice(self.candidates(start, goal_box, self.cfg.restrict_exploration, left)))
+        return self.greedy(start, goal_box, tiebreak, left)
 
     # ----------------------------------------------------------------------------- learning
     def update(self, start: int, goal_box: int, target: int, reward: float, next_start: int, done: bool) -> float:

@@ -93,6 +93,8 @@ class CommanderConfig:
                                       # G_i is known to reach" (paper App. C.1)
     avoid_no_reach: bool = True       # with no box known reachable, skip those found unreachable (ours)
     unoccupied_targets: str = "allow"  # "skip": never target a box no decision began or ended in (ours)
+    revisit: str = "allow"            # "avoid": never target a box this episode's trajectory already left
+                                      # (the goal's box excepted; Definition 3's condition 2; ours)
     self_target: str = "goal_box"     # "goal_box": target the box it is in only when that holds g* (code)
                                       # | "always": any box, its own included
     goal_box_target: str = "goal"     # the goal's box as target: "goal": the Tutor (GARA's Controller) is
@@ -341,6 +343,7 @@ RULES: dict[type, dict[str, Rule]] = {
         "epsilon_decay": SOFT, "epsilon_schedule": OneOf(("multiplicative", "linear")),
         "reward": OneOf(("paper", "code")), "goal_conditioned": FLAG, "transfer": OneOf(("paper", "code")),
         "step_size": OneOf(("constant", "visits")), "unoccupied_targets": OneOf(("allow", "skip")),
+        "revisit": OneOf(("allow", "avoid")),
         "restrict_exploration": FLAG, "restrict_greedy": FLAG, "avoid_no_reach": FLAG,
         "self_target": OneOf(("goal_box", "always")), "goal_box_target": OneOf(("goal", "centre")),
         "buffer_size": COUNT,
@@ -622,6 +625,7 @@ SOURCES: dict[str, str] = {
     "run.l": T1, "commander.k": "paper App. C.1", "commander.lr": "paper App. C.1",
     "commander.step_size": "paper App. C.1 (constant lr; \"visits\" is ours)",
     "commander.unoccupied_targets": "paper (any box; \"skip\" is ours)",
+    "commander.revisit": "paper (any box; \"avoid\" is ours)",
     "commander.gamma": "reference code", "commander.epsilon_start": "paper App. C.1",
     "commander.epsilon_min": "paper App. C.1", "commander.epsilon_decay": "reference code",
     "commander.epsilon_schedule": "reference code (paper: linear)",

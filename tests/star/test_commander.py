@@ -154,3 +154,18 @@ def test_unoccupied_targets_skip_boxes_no_decision_began_or_ended_in():
     skip.on_split(1, [1, 4], target=0, verdicts=["reach", "unknown"])
     assert skip.occupied[4] == skip.occupied[1] > 0
     assert list(Commander(3, CommanderConfig(unoccupied_targets="skip")).candidates(0, 2)) == [2]
+
+
+def test_revisit_avoid_breaks_a_greedy_two_cycle():
+    # From box 1 the best value points back to box 0, which the episode has already left: with
+    # the paper's "allow" the greedy choice goes back (the 2-cycle of PointMaze seed 4), with
+    # "avoid" it goes on to the next best, box 2. The goal's box and the current box are never
+    # "left" (the goal's box stays a candidate, so the restriction never empties the choice).
+    for revisit, want in (("allow", 0), ("avoid", 2)):
+        c = Commander(4, CommanderConfig(goal_conditioned=False, revisit=revisit))
+        c.q[1, 0] = [-1.0, -9.0, -2.0, -5.0]
+        assert c.greedy(1, goal_box=3, left={0}) == want
+    c = Commander(4, CommanderConfig(goal_conditioned=False, revisit="avoid"))
+    assert list(c.candidates(1, goal_box=3, left={0, 1, 3})) == [2, 3]
+    assert list(c.candidates(1, goal_box=3, left={0, 2})) == [3]
+    assert list(c.candidates(3, goal_box=3, left={0, 1, 2})) == [3]  # in the goal's box: stay
