@@ -18,8 +18,9 @@ Which targets it may choose from box G_i (`candidates`), in order:
 - with `revisit="avoid"` (ours), never a box the episode's trajectory has already left (`left`:
   the boxes earlier decisions began in, the current one and the goal's box excepted): Definition
   3's condition 2 asks that the goals of a trajectory be distinct, and a greedy 2-cycle between
-  two boxes (G_a -> G_b -> G_a ...) is what it rules out. The Q-learning bootstrap does not see
-  it (its candidates depend on the state alone).
+  two boxes (G_a -> G_b -> G_a ...) is what it rules out; `revisit="back"` rules out only the
+  box left last (the 2-cycle's step back). The Q-learning bootstrap sees neither (its
+  candidates depend on the state alone).
 Greedy ties (siblings of a split share their column) go to the box nearest the task goal.
 
 What the analysis found is `known[i, j]`: +1 reach, -1 no reach, 0 not known. When a box is
@@ -65,7 +66,8 @@ class Commander:
     # ----------------------------------------------------------------------------- choosing
     def candidates(self, start: int, goal_box: int, restrict: bool = True, left=()) -> np.ndarray:
         """The targets allowed from `start` (see the module docstring); never empty. `left`: the
-        boxes this episode has left (only read with `revisit="avoid"`)."""
+        boxes this episode has left, in the order it left them (read with `revisit` "avoid": all,
+        "back": the last)."""
         ok = np.ones(self.n, bool)
         if self.cfg.self_target == "goal_box" and start != goal_box and self.n > 1:
             ok[start] = False
@@ -74,9 +76,10 @@ class Commander:
             seen[goal_box] = True
             if (ok & seen).any():
                 ok &= seen
-        if self.cfg.revisit == "avoid" and len(left):
+        if self.cfg.revisit != "allow" and len(left):
             fresh = ok.copy()
-            fresh[[b for b in left if b not in (start, goal_box)]] = False
+            gone = list(left) if self.cfg.revisit == "avoid" else [list(left)[-1]]
+            fresh[[b for b in gone if b not in (start, goal_box)]] = False
             if fresh.any():
                 ok = fresh
         row = self.known[start]

@@ -94,7 +94,8 @@ class CommanderConfig:
     avoid_no_reach: bool = True       # with no box known reachable, skip those found unreachable (ours)
     unoccupied_targets: str = "allow"  # "skip": never target a box no decision began or ended in (ours)
     revisit: str = "allow"            # "avoid": never target a box this episode's trajectory already left
-                                      # (the goal's box excepted; Definition 3's condition 2; ours)
+                                      # (the goal's box excepted; Definition 3's condition 2; ours) | "back":
+                                      # never the box it left last
     self_target: str = "goal_box"     # "goal_box": target the box it is in only when that holds g* (code)
                                       # | "always": any box, its own included
     goal_box_target: str = "goal"     # the goal's box as target: "goal": the Tutor (GARA's Controller) is
@@ -343,7 +344,7 @@ RULES: dict[type, dict[str, Rule]] = {
         "epsilon_decay": SOFT, "epsilon_schedule": OneOf(("multiplicative", "linear")),
         "reward": OneOf(("paper", "code")), "goal_conditioned": FLAG, "transfer": OneOf(("paper", "code")),
         "step_size": OneOf(("constant", "visits")), "unoccupied_targets": OneOf(("allow", "skip")),
-        "revisit": OneOf(("allow", "avoid")),
+        "revisit": OneOf(("allow", "avoid", "back")),
         "restrict_exploration": FLAG, "restrict_greedy": FLAG, "avoid_no_reach": FLAG,
         "self_target": OneOf(("goal_box", "always")), "goal_box_target": OneOf(("goal", "centre")),
         "buffer_size": COUNT,

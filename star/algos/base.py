@@ -118,7 +118,7 @@ class HierarchicalAgent:
         p = self.partition
         start, gbox = p.lookup(psi), self._goal_box()
         target = self.commander.select(start, gbox, explore, tiebreak=p.distance_to(self.task_goal),
-                                       left=set(self.start_sequence) - {start})
+                                       left=[b for b in dict.fromkeys(reversed(self.start_sequence)) if b != start][::-1])
         lo, hi = self._target_box(target, gbox)
         self.cmd = {"start": start, "gbox": gbox, "target": target, "lo": lo, "hi": hi, "psi": psi.copy(),
                     "best": -np.inf, "n": 0}

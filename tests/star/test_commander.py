@@ -169,3 +169,11 @@ def test_revisit_avoid_breaks_a_greedy_two_cycle():
     assert list(c.candidates(1, goal_box=3, left={0, 1, 3})) == [2, 3]
     assert list(c.candidates(1, goal_box=3, left={0, 2})) == [3]
     assert list(c.candidates(3, goal_box=3, left={0, 1, 2})) == [3]  # in the goal's box: stay
+
+
+def test_revisit_back_rules_out_only_the_box_left_last():
+    # left in the order the episode left them: 0, then 2. "back" removes 2 only, "avoid" both.
+    back = Commander(4, CommanderConfig(goal_conditioned=False, revisit="back"))
+    avoid = Commander(4, CommanderConfig(goal_conditioned=False, revisit="avoid"))
+    assert list(back.candidates(1, goal_box=3, left=[0, 2])) == [0, 3]
+    assert list(avoid.candidates(1, goal_box=3, left=[0, 2])) == [3]

@@ -29,7 +29,7 @@ BAD = [
     ("commander.reward", "dense", "paper, code"),
     ("commander.transfer", "none", "paper, code"),
     ("commander.self_target", "never", "goal_box, always"),
-    ("commander.revisit", "never", "allow, avoid"),
+    ("commander.revisit", "never", "allow, avoid, back"),
     ("commander.goal_box_target", "center", "goal, centre"),
     ("commander.initial_cuts", "x=-4,30", "must start at -4 and end at 20"),
     ("commander.initial_cuts", "z=0,1", "not a psi dimension of PointMaze-v0; its dimensions: x, y"),
