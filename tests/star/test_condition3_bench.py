@@ -1,0 +1,43 @@
+"""`benchmarks/star_condition3.py` measures the fraction of G_i that F_k maps into G_j, sampled
+and proved on cells, for each moving pair of a run's evaluation."""
+import json
+import subprocess
+import sys
+
+import torch
+
+import reach
+
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def test_a_shift_maps_all_of_g0_into_g1_and_none_of_g1_into_g0(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    boxes = [{"lower": [0.0], "upper": [1.0]}, {"lower": [1.0], "upper": [3.0]}]
+    (run / "partition.json").write_text(json.dumps({"dim": 1, "names": ["x"], "low": [0.0], "high": [3.0],
+                                                    "boxes": boxes}))
+    (run / "goal_sequences.json").write_text(json.dumps({"episodes": [
+        {"starts": [0, 1, 1], "goals": [1, 0, 1], "final_state_psi": [1.5], "task_goal": [1.5], "success": True}]}))
+    # F_k(psi, G lower, G upper) = psi + 1.5: [0, 1] -> [1.5, 2.5], inside G_1 (with room for the
+    # bounds' outward rounding); [1, 3] -> [2.5, 4.5], outside G_0
+    reach.Network.from_layers([(torch.tensor([[1.0, 0.0, 0.0]], dtype=torch.float64),
+                                torch.tensor([1.5], dtype=torch.float64))]).save(run / "forward_model.pt")
+    r = subprocess.run([sys.executable, "benchmarks/star_condition3.py", str(run), "--max-cells", "8",
+                        "--samples", "1000", "--tag", "_t", "--out", str(tmp_path)],
+                       cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    rows = json.loads((tmp_path / "condition3_t.json").read_text())["runs"][0]["pairs"]
+    assert [p["pair"] for p in rows] == [[0, 1], [1, 0]]  # moving pairs, once each; the self target is none
+    assert rows[0]["sampled_fraction_in_G_j"] == 1.0 and rows[0]["proved_fraction"] == 1.0
+    assert rows[0]["whole_box_proved"] and rows[0]["cells"] == 8
+    assert rows[1]["sampled_fraction_in_G_j"] == 0.0 and rows[1]["proved_fraction"] == 0.0
+    assert not rows[1]["whole_box_proved"]
+
+
+def test_a_folder_that_is_no_run_is_a_one_line_error(tmp_path):
+    r = subprocess.run([sys.executable, "benchmarks/star_condition3.py", str(tmp_path), "--out", str(tmp_path)],
+                       cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "not a finished STAR run" in r.stderr and "Traceback" not in r.stderr
