@@ -149,7 +149,8 @@ def check_command(argv: list[str]) -> None:
         text = _benchmark_help(script)
         if len(argv) > 2 and not argv[2].startswith("-") and "{" in text:  # a subcommand
             text += _benchmark_help(script, argv[2])
-        for flag in (a.split("=")[0] for a in argv[2:] if a.startswith("--")):
+        own = argv[2:argv.index("--")] if "--" in argv else argv[2:]  # after "--": passed on, not its own
+        for flag in (a.split("=")[0] for a in own if a.startswith("--")):
             assert flag in text, f"{script} has no option {flag} (documented: {shlex.join(argv)})"
 
 
