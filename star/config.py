@@ -626,7 +626,7 @@ SOURCES: dict[str, str] = {
     "run.l": T1, "commander.k": "paper App. C.1", "commander.lr": "paper App. C.1",
     "commander.step_size": "paper App. C.1 (constant lr; \"visits\" is ours)",
     "commander.unoccupied_targets": "paper (any box; \"skip\" is ours)",
-    "commander.revisit": "paper (any box; \"avoid\" is ours)",
+    "commander.revisit": "paper (any box; \"avoid\" and \"back\" are ours)",
     "commander.gamma": "reference code", "commander.epsilon_start": "paper App. C.1",
     "commander.epsilon_min": "paper App. C.1", "commander.epsilon_decay": "reference code",
     "commander.epsilon_schedule": "reference code (paper: linear)",

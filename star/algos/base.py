@@ -118,7 +118,7 @@ class HierarchicalAgent:
         p = self.partition
         start, gbox = p.lookup(psi), self._goal_box()
         target = self.commander.select(start, gbox, explore, tiebreak=p.distance_to(self.task_goal),
-                                       left=[b for b in dict.fromkeys(reversed(self.start_sequence)) if b != start][::-1])
+                                       left=self._left(start))
         lo, hi = self._target_box(target, gbox)
         self.cmd = {"start": start, "gbox": gbox, "target": target, "lo": lo, "hi": hi, "psi": psi.copy(),
                     "best": -np.inf, "n": 0}
@@ -128,6 +128,12 @@ class HierarchicalAgent:
         if not self.use_tutor:
             self.subgoal = (lo + hi) / 2
         self.timers["commander"] += time.perf_counter() - t0
+
+    def _left(self, start: int) -> list[int]:
+        """The boxes this episode's decisions began in, other than `start`, in the order the
+        episode last left them: starts [3, 1, 3, 2] from box 5 -> [1, 3, 2]."""
+        last = dict.fromkeys(reversed(self.start_sequence))  # each box at its last visit, newest first
+        return [b for b in last if b != start][::-1]
 
     def _target_box(self, target: int, gbox: int) -> tuple[np.ndarray, np.ndarray]:
         """Where the levels below are sent for the target box: the box itself, or, for the task

@@ -177,3 +177,24 @@ def test_revisit_back_rules_out_only_the_box_left_last():
     avoid = Commander(4, CommanderConfig(goal_conditioned=False, revisit="avoid"))
     assert list(back.candidates(1, goal_box=3, left=[0, 2])) == [0, 3]
     assert list(avoid.candidates(1, goal_box=3, left=[0, 2])) == [3]
+
+
+def test_the_agent_hands_the_commander_the_boxes_its_episode_left():
+    import gymnasium as gym
+
+    import envs  # noqa: F401
+    from star.algos import make_agent
+    from star.config import Config
+
+    for revisit, back_again in (("allow", True), ("avoid", False)):
+        cfg = Config.for_env("PointMaze-v0", "star").override({"commander.revisit": revisit})
+        env = gym.make("PointMaze-v0", goal_mode="eval")
+        agent = make_agent("star", cfg, env)
+        obs, info = env.reset(seed=0)
+        agent.reset(obs, info)
+        start, gbox = agent.partition.lookup(obs[agent.psi_idx]), agent._goal_box()
+        other = next(b for b in range(len(agent.partition)) if b not in (start, gbox))
+        agent.start_sequence = [other]                  # the episode began in `other` and left it
+        agent.commander.q[start, :, other] = 10.0       # the greedy choice would go back there
+        agent.act(obs, explore=False)
+        assert (agent.cmd["target"] == other) == back_again
