@@ -72,7 +72,11 @@ def main(argv=None) -> int:
         except (OSError, KeyError, ValueError) as e:
             print(f"star_condition3: {run}: not a finished STAR run ({e})", file=sys.stderr)
             return 2
-        pairs = list(dict.fromkeys((s, g) for e in eps for s, g in zip(e.get("starts", []), e["goals"]) if s != g))
+        if any("starts" not in e for e in eps):
+            print(f"star_condition3: {run}: goal_sequences.json has no start boxes (an older run); "
+                  "its pairs cannot be read", file=sys.stderr)
+            return 2
+        pairs = list(dict.fromkeys((s, g) for e in eps for s, g in zip(e["starts"], e["goals"]) if s != g))
         rows = [pair_row(net, boxes, i, j, a.max_cells, a.samples, gen) for i, j in pairs]
         for r in rows:
             print(f"| {run.name} | G_{r['pair'][0]} -> G_{r['pair'][1]} | {r['sampled_fraction_in_G_j']:.3f} | "

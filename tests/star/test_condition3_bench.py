@@ -3,12 +3,11 @@ and proved on cells, for each moving pair of a run's evaluation."""
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import torch
 
 import reach
-
-from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -41,3 +40,13 @@ def test_a_folder_that_is_no_run_is_a_one_line_error(tmp_path):
     r = subprocess.run([sys.executable, "benchmarks/star_condition3.py", str(tmp_path), "--out", str(tmp_path)],
                        cwd=REPO, capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "not a finished STAR run" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_run_saved_without_start_boxes_is_refused_by_name(tmp_path):
+    (tmp_path / "partition.json").write_text(json.dumps({"boxes": [{"lower": [0.0], "upper": [1.0]}]}))
+    (tmp_path / "goal_sequences.json").write_text(json.dumps({"episodes": [{"goals": [0]}]}))
+    reach.Network.from_layers([(torch.ones(1, 3, dtype=torch.float64), torch.zeros(1, dtype=torch.float64))]
+                              ).save(tmp_path / "forward_model.pt")
+    r = subprocess.run([sys.executable, "benchmarks/star_condition3.py", str(tmp_path), "--out", str(tmp_path)],
+                       cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "no start boxes" in r.stderr and "Traceback" not in r.stderr
