@@ -21,21 +21,22 @@ import torch
 
 import reach
 from reach.files import atomic_write_text
+from verify.definitions import commander_transitions, forward_input_box
+from verify.run import RunFormatError, load_run
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def pair_row(net, boxes, i: int, j: int, max_cells: int, samples: int, gen) -> dict:
-    gi, gj = boxes[i], boxes[j]
-    d = len(gi["lower"])
+def pair_row(net, partition, i: int, j: int, max_cells: int, samples: int, gen) -> dict:
+    Gi, Gj = partition.box(i), partition.box(j)
+    d = partition.dim
     cells = max(1, int(round(max_cells ** (1 / d) + 1e-9)))
     while cells > 1 and cells ** d > max_cells:
         cells -= 1
-    lo, hi = torch.tensor(gi["lower"], dtype=torch.float64), torch.tensor(gi["upper"], dtype=torch.float64)
-    tgt = reach.Box(torch.tensor(gj["lower"], dtype=torch.float64), torch.tensor(gj["upper"], dtype=torch.float64))
-    const = torch.tensor(gj["lower"] + gj["upper"], dtype=torch.float64)  # F_k's target inputs
+    lo, hi = Gi.lower, Gi.upper
+    const = torch.cat([Gj.lower, Gj.upper])  # F_k's target inputs
     x = lo + (hi - lo) * torch.rand(samples, d, dtype=torch.float64, generator=gen)
-    sampled = tgt.contains(net(torch.cat([x, const.expand(samples, -1)], 1))).double().mean().item()
+    sampled = Gj.contains(net(torch.cat([x, const.expand(samples, -1)], 1))).double().mean().item()
     w = (hi - lo) / cells
     offs = torch.tensor(list(itertools.product(range(cells), repeat=d)), dtype=torch.float64)
     cl = lo + offs * w
@@ -43,11 +44,11 @@ def pair_row(net, boxes, i: int, j: int, max_cells: int, samples: int, gen) -> d
     n = len(cl)
     b = reach.bounds(net, reach.Box(torch.cat([cl, const.expand(n, -1)], 1), torch.cat([ch, const.expand(n, -1)], 1)),
                      domain="deeppoly")
-    proved = ((b.lower >= tgt.lower) & (b.upper <= tgt.upper)).all(1).double().mean().item()
-    whole = reach.bounds(net, reach.Box(torch.cat([lo, const]), torch.cat([hi, const])), domain="deeppoly")
-    return {"pair": [i, j], "G_i": gi, "G_j": gj, "sampled_fraction_in_G_j": sampled,
-            "cells": n, "cells_per_dim": cells, "proved_fraction": proved,
-            "whole_box_proved": bool(((whole.lower >= tgt.lower) & (whole.upper <= tgt.upper)).all())}
+    whole = reach.bounds(net, forward_input_box(Gi, Gj), domain="deeppoly")
+    return {"pair": [i, j], "G_i": {"lower": lo.tolist(), "upper": hi.tolist()},
+            "G_j": {"lower": Gj.lower.tolist(), "upper": Gj.upper.tolist()}, "sampled_fraction_in_G_j": sampled,
+            "cells": n, "cells_per_dim": cells, "proved_fraction": Gj.contains(b).double().mean().item(),
+            "whole_box_proved": bool(Gj.contains(whole))}
 
 
 def main(argv=None) -> int:
@@ -66,21 +67,19 @@ def main(argv=None) -> int:
     print("|---|---|---|---|---|")
     for run in map(Path, a.runs):
         try:
-            boxes = json.loads((run / "partition.json").read_text())["boxes"]
-            eps = json.loads((run / "goal_sequences.json").read_text())["episodes"]
-            net = reach.Network.load(run / "forward_model.pt")
-        except (OSError, KeyError, ValueError) as e:
+            r = load_run(run)
+        except RunFormatError as e:
             print(f"star_condition3: {run}: not a finished STAR run ({e})", file=sys.stderr)
             return 2
-        if any("starts" not in e for e in eps):
+        if any(e.starts is None for e in r.episodes):
             print(f"star_condition3: {run}: goal_sequences.json has no start boxes (an older run); "
                   "its pairs cannot be read", file=sys.stderr)
             return 2
-        pairs = list(dict.fromkeys((s, g) for e in eps for s, g in zip(e["starts"], e["goals"]) if s != g))
-        rows = [pair_row(net, boxes, i, j, a.max_cells, a.samples, gen) for i, j in pairs]
-        for r in rows:
-            print(f"| {run.name} | G_{r['pair'][0]} -> G_{r['pair'][1]} | {r['sampled_fraction_in_G_j']:.3f} | "
-                  f"{r['proved_fraction']:.3f} ({r['cells']} cells) | {'yes' if r['whole_box_proved'] else 'no'} |")
+        pairs = list(dict.fromkeys(p for e in r.episodes for p in commander_transitions(e.starts, e.goals)))
+        rows = [pair_row(r.model, r.partition, i, j, a.max_cells, a.samples, gen) for i, j in pairs]
+        for w in rows:
+            print(f"| {run.name} | G_{w['pair'][0]} -> G_{w['pair'][1]} | {w['sampled_fraction_in_G_j']:.3f} | "
+                  f"{w['proved_fraction']:.3f} ({w['cells']} cells) | {'yes' if w['whole_box_proved'] else 'no'} |")
         out.append({"run": str(run), "pairs": rows})
     path = Path(a.out) / f"condition3{a.tag}.json"
     path.parent.mkdir(parents=True, exist_ok=True)

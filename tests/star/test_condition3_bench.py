@@ -43,7 +43,8 @@ def test_a_folder_that_is_no_run_is_a_one_line_error(tmp_path):
 
 
 def test_a_run_saved_without_start_boxes_is_refused_by_name(tmp_path):
-    (tmp_path / "partition.json").write_text(json.dumps({"boxes": [{"lower": [0.0], "upper": [1.0]}]}))
+    (tmp_path / "partition.json").write_text(json.dumps({"dim": 1, "names": ["x"], "low": [0.0], "high": [1.0],
+                                                         "boxes": [{"lower": [0.0], "upper": [1.0]}]}))
     (tmp_path / "goal_sequences.json").write_text(json.dumps({"episodes": [{"goals": [0]}]}))
     reach.Network.from_layers([(torch.ones(1, 3, dtype=torch.float64), torch.zeros(1, dtype=torch.float64))]
                               ).save(tmp_path / "forward_model.pt")
