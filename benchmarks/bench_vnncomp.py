@@ -32,6 +32,7 @@ import argparse
 import json
 import os
 import random
+import re
 import statistics
 import subprocess
 import sys
@@ -189,6 +190,8 @@ def main(argv=None) -> int:
     pick = ap.add_mutually_exclusive_group()
     pick.add_argument("--limit", type=int, help="the first N instances of the instances file")
     pick.add_argument("--sample", type=int, help="N instances drawn at random (--seed), run in file order")
+    ap.add_argument("--match", metavar="REGEX", help="only the instances whose 'MODEL PROPERTY' (as the instances "
+                    "file names them) matches, e.g. '256x4'; before --limit or --sample")
     ap.add_argument("--seed", type=int, default=0, help="for --sample and the attacks (default 0)")
     ap.add_argument("--timeout-scale", type=float, default=1.0, help="each instance's limit: listed timeout x F")
     ap.add_argument("--domain", default="deeppoly")
@@ -204,6 +207,16 @@ def main(argv=None) -> int:
         print(f"{args.benchmark}: no {csv_path} (set {var})", file=sys.stderr)
         return 2
     instances = read_instances(csv_path)
+    if args.match:
+        try:
+            pattern = re.compile(args.match)
+        except re.error as e:
+            print(f"--match: not a regular expression: {args.match!r} ({e})", file=sys.stderr)
+            return 2
+        instances = [inst for inst in instances if pattern.search(f"{inst.model} {inst.prop}")]
+        if not instances:
+            print(f"--match: no instance of {csv_path} matches {args.match!r}", file=sys.stderr)
+            return 2
     if args.limit:
         instances = instances[: args.limit]
     elif args.sample and args.sample < len(instances):

@@ -12,13 +12,25 @@ when its clamped bounds cross (l > u: no input satisfies its constraints).
 
 Subdomains that bound leaves unproved get a second one (`_optimised`): alpha-CROWN lower slopes
 and beta-CROWN multipliers of the split constraints, chosen by a few Adam steps on a plain
-differentiable CROWN bound (`_crown_lower`, float64, no rounding: it only chooses), then applied
+differentiable CROWN bound (`_crown_lower`, in float32 without rounding terms: it only chooses), then applied
 in one sound DeepPoly call on the output chain, which accepts any values (it clamps alpha to
 [0, 1], keeps multipliers of the allowed sign only and charges their rounding). The box vertices
 minimising the optimised linear bounds are tried as counterexamples. Without the multipliers a
 subdomain whose neurons are all fixed is bounded over the whole box, not over the polytope its
 constraints cut out; with them (at the optimum) over that polytope. One that stays unproved
-with nothing left to split stops the search ("nothing to split").
+with nothing left to split stops the search ("nothing to split"). Warm start: a child's Adam
+steps start from its parent's final slopes and multipliers (the new split's multiplier at 0),
+kept beside the frontier in float32, so the optimisation goes on down the tree instead of
+restarting at every subdomain.
+
+Hidden layers' bounds (`tighten_hidden`, alpha-CROWN's intermediate bounds), once, over the
+whole box, when DeepPoly alone does not prove it: each unstable neuron's lower and upper bound
+gets its own lower slopes for the ReLUs before it, chosen by Adam steps, then recomputed soundly
+by DeepPoly (one box per neuron bound, so one slope vector each) and intersected with what was
+known; later layers start from the tighter ones. Every subdomain lies in the box, so these
+bounds hold in each: they are intersected into every subdomain's DeepPoly call beside its
+split constraints. (Measured on mnist_fc 256x4 at 0.05, prop 0: 404 unstable neurons at the
+root with DeepPoly, 204 after.)
 
 Branching: BaBSR's intercept score (Bunel et al., "Branch and bound for piecewise linear neural
 network verification", JMLR 2020): for an unstable neuron, the amount by which the intercept of
@@ -46,7 +58,7 @@ import torch
 
 from .box import Box
 from .domains.deeppoly import DeepPoly
-from .network import Network
+from .network import Affine, Network
 from .property import LinearProperty
 
 __all__ = ["check_relu", "relu_batch_size", "split_given"]
@@ -82,12 +94,13 @@ def split_given(network: Network, phases: torch.Tensor, dtype=torch.float64):
     return given
 
 
-def _bound(dom: DeepPoly, spec: Network, input_box: Box, phases: torch.Tensor):
-    """One DeepPoly call for the subdomains `phases` (B, H): the result, and per subdomain the
-    flat (B, H) pre-activation bounds and branching scores of the hidden neurons."""
+def _bound(dom: DeepPoly, spec: Network, input_box: Box, phases: torch.Tensor, known=None):
+    """One DeepPoly call for the subdomains `phases` (B, H), each also within the bounds `known`
+    (tighten_hidden's, or None): the result, and per subdomain the flat (B, H) pre-activation
+    bounds and branching scores of the hidden neurons."""
     B = phases.shape[0]
     box = Box(input_box.lower.expand(B, -1), input_box.upper.expand(B, -1), _check=False)
-    res = dom.run(spec, box, given=split_given(spec, phases, dom.dtype), branching_scores=True)
+    res = dom.run(spec, box, given=_merge(split_given(spec, phases, dom.dtype), known), branching_scores=True)
     idx = [k for k, layer in enumerate(spec.layers) if layer.relu]
     lo = torch.cat([res.layer_bounds[k][0] for k in idx], dim=1)
     hi = torch.cat([res.layer_bounds[k][1] for k in idx], dim=1)
@@ -95,73 +108,176 @@ def _bound(dom: DeepPoly, spec: Network, input_box: Box, phases: torch.Tensor):
     return res, lo, hi, score
 
 
-def _crown_lower(params, x_lo, x_hi, bounds, alpha, beta, signs, minimisers=False):
-    """Lower bounds (B, R) of the spec network's rows by CROWN back-substitution over fixed
-    pre-activation bounds, differentiable in the lower slopes `alpha[k]` (B, n_k) and the split
-    multipliers `beta[k]` (B, R, n_k) >= 0 (the term -beta s z, s = +1 active / -1 inactive).
-    Exact float64 arithmetic assumed: this only *chooses* alpha and beta; the bound used is
-    DeepPoly's, recomputed soundly with them (`_optimised`). `minimisers=True` also returns
-    the box vertices that minimise each row's linear bound, (B, R, n): attack candidates."""
-    Lam = params[-1].W.expand(x_lo.shape[0], -1, -1)  # (B, R, n)
-    const = params[-1].b.expand(x_lo.shape[0], -1)
-    for i in range(len(params) - 2, -1, -1):
+def _back(params, m: int, Lam, const, x_lo, x_hi, bounds, alpha, beta=None, signs=None, minimisers=False):
+    """CROWN back-substitution of the rows `Lam` (B, R, n) over layer m's input, plus `const`
+    (B, R), through layers m-1 .. 0 over fixed pre-activation bounds: their lower bounds (B, R)
+    over the input box, differentiable in the lower slopes `alpha[k]` ((B, n_k), shared by the
+    rows, or (B, R, n_k), one per row) and the split multipliers `beta[k]` (B, R, n_k) >= 0 (the
+    term -beta s z, s = +1 active / -1 inactive). Exact arithmetic assumed (it runs in CHOICE): this only
+    *chooses* alpha and beta; the bounds used are DeepPoly's, recomputed soundly with them.
+    `minimisers=True` also returns where each row's final coefficients are positive, (B, R,
+    n_in): the box vertex at the lower end there and the upper end elsewhere minimises the row's
+    linear bound (an attack candidate)."""
+    for i in range(m - 1, -1, -1):
         p = params[i]
         if p.relu:
             l, u = bounds[i]
             unstable = (l < 0) & (u > 0)
             one = (l >= 0).to(l.dtype)
-            su = torch.where(unstable, u / (u - l).clamp(min=1e-300), one)
+            su = torch.where(unstable, u / (u - l).clamp(min=torch.finfo(l.dtype).tiny), one)
             tu = torch.where(unstable, -su * l, torch.zeros_like(l))
-            sl = torch.where(unstable, alpha[i], one)
+            a = alpha[i] if alpha[i].dim() == 3 else alpha[i].unsqueeze(1)
+            sl = torch.where(unstable.unsqueeze(1), a, one.unsqueeze(1))
             neg = Lam.clamp(max=0)
             const = const + (neg * tu.unsqueeze(1)).sum(dim=-1)
-            Lam = Lam.clamp(min=0) * sl.unsqueeze(1) + neg * su.unsqueeze(1) - beta[i] * signs[i].unsqueeze(1)
+            Lam = Lam.clamp(min=0) * sl + neg * su.unsqueeze(1)
+            if beta is not None and beta[i] is not None:
+                Lam = Lam - beta[i] * signs[i].unsqueeze(1)
         const = const + Lam @ p.b
         Lam = Lam @ p.W
     c, w = (x_lo + x_hi) / 2, (x_hi - x_lo) / 2
     lower = const + (Lam @ c.unsqueeze(-1)).squeeze(-1) - (Lam.abs() @ w.unsqueeze(-1)).squeeze(-1)
     if minimisers:
-        return lower, torch.where(Lam > 0, x_lo.unsqueeze(1), x_hi.unsqueeze(1))
+        return lower, Lam > 0
     return lower
 
 
-def _optimised(dom: DeepPoly, spec: Network, input_box: Box, phases, res, prop, iters: int, lr: float = 0.1):
+def _crown_lower(params, x_lo, x_hi, bounds, alpha, beta, signs, minimisers=False):
+    """Lower bounds (B, R) of the spec network's rows (`_back` from its last layer)."""
+    B = x_lo.shape[0]
+    return _back(params, len(params) - 1, params[-1].W.expand(B, -1, -1), params[-1].b.expand(B, -1), x_lo, x_hi,
+                 bounds, alpha, beta, signs, minimisers)
+
+
+# the dtype the optimisers choose slopes and multipliers in: their arithmetic decides nothing
+# (DeepPoly recomputes every bound used soundly in its own dtype), so float32's speed is free
+CHOICE = torch.float32
+
+
+def tighten_hidden(dom: DeepPoly, spec: Network, input_box: Box, layer_bounds, iters: int = 20, lr: float = 0.1,
+                   deadline: float | None = None, chunk: int = 64):
+    """Sound, tighter pre-activation bounds of the hidden layers over the whole input box
+    (alpha-CROWN's intermediate bounds): layer by layer from the second ReLU layer on, each
+    unstable neuron's lower and upper bound gets its own lower slopes for the ReLUs before it,
+    chosen by `iters` Adam steps on `_back` (each row's own bound), then recomputed soundly by
+    DeepPoly on the network cut after that layer (one box per row, the row's slopes as `alpha`,
+    the earlier layers' bounds `given`, `output_only`), and intersected with what was known.
+    Every later layer's bounds then start from the tighter ones. `layer_bounds`: a DeepPoly
+    result's, batch of one. Returns `given` for DeepPoly.run: (lower, upper) of shape (1, n_k)
+    per ReLU layer, None elsewhere. Sound for any slopes: an unfinished optimisation (the
+    `deadline`, perf_counter seconds) only leaves bounds looser."""
+    params = spec.params(CHOICE)
+    bounds = [(l.detach().double().clone(), u.detach().double().clone()) for l, u in layer_bounds]
+    relu = [k for k, layer in enumerate(spec.layers) if layer.relu]
+    x_lo, x_hi = input_box.lower.to(CHOICE).reshape(1, -1), input_box.upper.to(CHOICE).reshape(1, -1)
+    for m in relu[1:]:  # the first layer's bounds are one affine map of the box: nothing to choose
+        l, u = bounds[m]
+        rows = torch.nonzero((l[0] < 0) & (u[0] > 0)).squeeze(1)
+        if rows.numel() == 0:
+            continue
+        if deadline is not None and time.perf_counter() > deadline:
+            break
+        k = rows.numel()
+        layer = spec.layers[m]
+        W64 = torch.cat([layer.W[rows], -layer.W[rows]])  # lower bounds of z and of -z (exact negation)
+        b64 = torch.cat([layer.b[rows], -layer.b[rows]])
+        W, b = W64.to(CHOICE), b64.to(CHOICE)
+        alpha = [((bounds[i][1] > -bounds[i][0]).to(CHOICE).expand(2 * k, -1).unsqueeze(0).clone().requires_grad_(True)
+                  if i < m and params[i].relu else None) for i in range(len(params))]
+        chosen_over = [(lo_.to(CHOICE), hi_.to(CHOICE)) for lo_, hi_ in bounds]
+        opt = torch.optim.Adam([a for a in alpha if a is not None], lr=lr)
+        for _ in range(iters):
+            if deadline is not None and time.perf_counter() > deadline:
+                break
+            with torch.enable_grad():
+                loss = -_back(params, m, W.unsqueeze(0), b.unsqueeze(0), x_lo, x_hi, chosen_over, alpha).sum()
+                opt.zero_grad()
+                loss.backward()
+            opt.step()
+            with torch.no_grad():
+                for a in alpha:
+                    if a is not None:
+                        a.clamp_(0, 1)
+        sound = torch.empty(2 * k, dtype=torch.float64)
+        for r0 in range(0, 2 * k, chunk):  # one box per row, so each row has its own slopes
+            r1 = min(2 * k, r0 + chunk)
+            cut = Network(spec.layers[:m] + [Affine(W64[r0:r1], b64[r0:r1], False)])
+            c = r1 - r0
+            box = Box(input_box.lower.reshape(1, -1).expand(c, -1), input_box.upper.reshape(1, -1).expand(c, -1),
+                      _check=False)
+            given = [(lo_.expand(c, -1), hi_.expand(c, -1)) for lo_, hi_ in bounds[:m]] + [None]
+            slopes = [None if a is None else a.detach()[0, r0:r1].double() for a in alpha[:m]] + [None]
+            with torch.no_grad():
+                out = dom.run(cut, box, given=given, alpha=slopes, output_only=True)
+            sound[r0:r1] = out.output.lower.diagonal().double()
+        l, u = l.clone(), u.clone()
+        l[0, rows] = torch.maximum(l[0, rows], sound[:k])
+        u[0, rows] = torch.minimum(u[0, rows], -sound[k:])
+        bounds[m] = (l, u)
+    return [bounds[k] if layer.relu else None for k, layer in enumerate(spec.layers)]
+
+
+def _merge(given, known):
+    """Split constraints `given` (split_given) intersected with bounds `known` for every
+    subdomain (tighten_hidden's, batch of one)."""
+    if known is None:
+        return given
+    return [g if kb is None else (torch.maximum(g[0], kb[0]), torch.minimum(g[1], kb[1]))
+            for g, kb in zip(given, known)]
+
+
+def _optimised(dom: DeepPoly, spec: Network, input_box: Box, phases, res, prop, iters: int, lr: float = 0.1,
+               init=None):
     """Output lower bounds (B, R) from DeepPoly with alpha-CROWN lower slopes and beta-CROWN
     multipliers of the split constraints, chosen by `iters` Adam steps on `_crown_lower` (the
     property's rows not yet proved weigh in), then applied in one sound DeepPoly call
     (`output_only`, the hidden layers' bounds of `res` given). Sound whatever the optimiser
-    finds: DeepPoly keeps only multipliers of allowed sign and clamps alpha to [0, 1]."""
+    finds: DeepPoly keeps only multipliers of allowed sign and clamps alpha to [0, 1].
+    `init`: (alpha (B, H), beta (B, R, H)) to start from (the parent's, warm start), or None for
+    DeepPoly's adaptive slopes and zero multipliers. Returns the bounds, the bound minimisers
+    (attack candidates) and the final (alpha, beta), float32, for the children."""
     B = phases.shape[0]
-    params = spec.params(torch.float64)
-    bounds = [(l.detach().double(), u.detach().double()) for l, u in res.layer_bounds]
+    params = spec.params(CHOICE)
+    bounds = [(l.detach().to(CHOICE), u.detach().to(CHOICE)) for l, u in res.layer_bounds]
     signs, start = [], 0
     for layer in spec.layers:
         if layer.relu:
             n = layer.W.shape[0]
-            signs.append(phases[:, start : start + n].double())
+            signs.append(phases[:, start : start + n].to(CHOICE))
             start += n
         else:
             signs.append(None)
-    x_lo = input_box.lower.double().expand(B, -1)
-    x_hi = input_box.upper.double().expand(B, -1)
+    x_lo = input_box.lower.to(CHOICE).expand(B, -1)
+    x_hi = input_box.upper.to(CHOICE).expand(B, -1)
     R = params[-1].W.shape[0]
-    alpha, beta, opt_vars = [], [], []
+    alpha, beta, opt_vars, start = [], [], [], 0
     for k, layer in enumerate(spec.layers):
         if layer.relu:
             l, u = bounds[k]
-            a = (u > -l).double().requires_grad_(True)  # DeepPoly's adaptive choice to start from
-            b = torch.zeros(B, R, l.shape[1], dtype=torch.float64, requires_grad=True)
+            n = l.shape[1]
+            if init is None:
+                a = (u > -l).to(CHOICE)  # DeepPoly's adaptive choice to start from
+                b = torch.zeros(B, R, n, dtype=CHOICE)
+            else:
+                a = init[0][:, start : start + n].to(CHOICE).clone()
+                b = init[1][:, :, start : start + n].to(CHOICE).clone()
+            start += n
+            a.requires_grad_(True)
+            b.requires_grad_(True)
             opt_vars += [a, b]
         else:
             a = b = None
         alpha.append(a)
         beta.append(b)
     opt = torch.optim.Adam(opt_vars, lr=lr)
-    d = prop.d.double()
+    d = prop.d.to(CHOICE)
     for _ in range(iters):
         with torch.enable_grad():
             lower = _crown_lower(params, x_lo, x_hi, bounds, alpha, beta, signs)
-            loss = -(lower - d).clamp(max=0).sum()  # push the rows that are not yet above d
+            short = (lower - d).clamp(max=0)
+            if not bool((short < 0).any()):  # every row above d (by the unsound estimate): stop here
+                break
+            loss = -short.sum()  # push the rows that are not yet above d
             opt.zero_grad()
             loss.backward()
         opt.step()
@@ -171,16 +287,20 @@ def _optimised(dom: DeepPoly, spec: Network, input_box: Box, phases, res, prop, 
                     a.clamp_(0, 1)
                     b.clamp_(min=0)
     with torch.no_grad():
-        _, candidates = _crown_lower(params, x_lo, x_hi, bounds, alpha, beta, signs, minimisers=True)
-        lagrange = [None if b is None else b * s.unsqueeze(1) for b, s in zip(beta, signs)]
+        _, positive = _crown_lower(params, x_lo, x_hi, bounds, alpha, beta, signs, minimisers=True)
+        candidates = torch.where(positive, input_box.lower.unsqueeze(0).unsqueeze(0),
+                                 input_box.upper.unsqueeze(0).unsqueeze(0))  # vertices of the box as given
+        lagrange = [None if b is None else (b * s.unsqueeze(1)).double() for b, s in zip(beta, signs)]
         given = [(l, u) for l, u in res.layer_bounds[:-1]] + [None]
         box = Box(input_box.lower.expand(B, -1), input_box.upper.expand(B, -1), _check=False)
-        out = dom.run(spec, box, given=given, alpha=[None if a is None else a.detach() for a in alpha],
+        out = dom.run(spec, box, given=given, alpha=[None if a is None else a.detach().double() for a in alpha],
                       lagrange=lagrange, output_only=True)
+        final = (torch.cat([a for a in alpha if a is not None], dim=1).float(),
+                 torch.cat([b for b in beta if b is not None], dim=2).float())
     # two sound enclosures of the subdomain's pre-activations that cross mean it is empty: proved
     # (said explicitly: DeepPoly's bounds past the crossing are placeholders)
     lower = torch.where(out.extra["infeasible"].unsqueeze(1), math.inf, out.output.lower)
-    return lower, candidates
+    return lower, candidates, final
 
 
 def _choose_neurons(lo, hi, score, phases) -> torch.Tensor:
@@ -201,33 +321,60 @@ def _subresult(res, mask):
     return _Sub([(l[mask], u[mask]) for l, u in res.layer_bounds])
 
 
-def default_max_frontier(network: Network, budget_bytes: int = 1 << 28) -> int:
-    """Open subdomains kept at most: `budget_bytes` of int8 phase vectors."""
-    return max(2, budget_bytes // max(1, sum(hidden_widths(network))))
+def default_max_frontier(network: Network, budget_bytes: int = 1 << 28, rows: int = 0) -> int:
+    """Open subdomains kept at most: `budget_bytes` of int8 phase vectors, and with `rows` > 0
+    (the property's rows) of the warm starts they carry: float32 slopes (H) and multipliers
+    (rows x H)."""
+    H = max(1, sum(hidden_widths(network)))
+    per = H + (4 * H * (1 + rows) if rows else 0)
+    return max(2, budget_bytes // per)
 
 
 def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier, *, max_leaves: int,
                max_frontier: int | None, timeout: float | None, batch_size: int | None, t0: float,
-               optimise: int = 20, **domain_options):
+               optimise: int = 40, optimise_hidden: int = 20, warm_start: bool = True,
+               **domain_options):
     """The ReLU-splitting search; `check` has validated the arguments. Returns (verdict,
-    counterexample, output, stats)."""
+    counterexample, output, stats). `optimise`: Adam steps of the output bound's slopes and
+    multipliers per unproved subdomain; `optimise_hidden`: of the hidden layers' bounds
+    (tighten_hidden), once, over the whole box, if DeepPoly alone does not prove it (0: off);
+    `warm_start`: each child's optimisation starts from its parent's final slopes and
+    multipliers (the new split's multipliers at 0) instead of from DeepPoly's choice."""
     spec = network.with_spec(prop.C)
     dom = DeepPoly(sound=True, dtype=domain_options.pop("dtype", torch.float64), **domain_options)
     H = sum(hidden_widths(network))
-    cap = default_max_frontier(network) if max_frontier is None else max_frontier
+    warm_start = warm_start and optimise > 0
+    R = prop.C.shape[0]
+    cap = default_max_frontier(network, rows=R if warm_start else 0) if max_frontier is None else max_frontier
     B_max = relu_batch_size(spec) if batch_size is None else batch_size
     frontier = torch.zeros(1, H, dtype=torch.int8)  # (N, H): the root, no split
     stats = {"rounds": 0, "domain_calls": 0, "domain_boxes": 0, "attack_points": 0, "splits": 0,
-             "proved": 0, "infeasible": 0, "max_open": 1}
+             "proved": 0, "infeasible": 0, "max_open": 1, "closed": 0.0}
     created = 1
     lo_box, hi_box = input_box.lower.unsqueeze(0), input_box.upper.unsqueeze(0)
+    known = None  # bounds every subdomain lies within (tighten_hidden's)
+    warm = None  # with warm_start, after the root: (alpha (N, H), beta (N, R, H)) beside the frontier
+    if optimise_hidden > 0:
+        res, *_ = _bound(dom, spec, input_box, frontier)
+        stats["domain_calls"] += 1
+        if not bool((res.extra["infeasible"] | prop.proved_by(res.output.lower)).all()):
+            t = time.perf_counter()
+            known = tighten_hidden(dom, spec, input_box, res.layer_bounds, optimise_hidden,
+                                   deadline=None if timeout is None else t0 + timeout)
+            stats["tighten_hidden_s"] = round(time.perf_counter() - t, 3)
+            stats["unstable_root"] = [int(((l < 0) & (u > 0)).sum()) for (l, u), layer in zip(res.layer_bounds, spec.layers)
+                                      if layer.relu]
+            stats["unstable_tightened"] = [int(((l < 0) & (u > 0)).sum()) for l, u in (b for b in known if b is not None)]
     while frontier.shape[0]:
         if timeout is not None and time.perf_counter() - t0 > timeout:
             stats["stopped"] = "timeout"
             break
         stats["rounds"] += 1
         phases, frontier = frontier[-B_max:], frontier[:-B_max]  # depth first: the newest
-        res, lo, hi, score = _bound(dom, spec, input_box, phases)
+        init = None
+        if warm is not None:
+            init, warm = (warm[0][-B_max:], warm[1][-B_max:]), (warm[0][:-B_max], warm[1][:-B_max])
+        res, lo, hi, score = _bound(dom, spec, input_box, phases, known)
         stats["domain_calls"] += 1
         stats["domain_boxes"] += phases.shape[0]
         infeasible = res.extra["infeasible"]
@@ -235,7 +382,11 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
         if optimise > 0 and not bool(proved.all()):  # alpha/beta-optimised bounds for the others
             todo = ~proved
             sub = _subresult(res, todo)
-            low, candidates = _optimised(dom, spec, input_box, phases[todo], sub, prop, optimise)
+            low, candidates, final = _optimised(dom, spec, input_box, phases[todo], sub, prop, optimise,
+                                                init=None if init is None else (init[0][todo], init[1][todo]))
+            if warm_start:
+                ends = (torch.zeros(phases.shape[0], H), torch.zeros(phases.shape[0], R, H))
+                ends[0][todo], ends[1][todo] = final
             found = falsifier.confirm(candidates.reshape(-1, candidates.shape[-1]))  # the bound's own minimisers
             if found is not None:
                 stats["leaves"] = created
@@ -246,6 +397,8 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
             proved = proved.clone()
             proved[todo] = better
         stats["proved"] += int(proved.sum())
+        # the share of the search tree closed: a subdomain with t splits is 2^-t of it
+        stats["closed"] += float((2.0 ** -(phases[proved] != 0).sum(dim=1).double()).sum())
         stats["infeasible"] += int(infeasible.sum())
         found = falsifier.search(lo_box, hi_box)
         stats["attack_points"] = falsifier.points
@@ -256,6 +409,8 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
         if not todo.any():
             continue
         phases, lo, hi, score = phases[todo], lo[todo], hi[todo], score[todo]
+        if warm_start:
+            ends = (ends[0][todo], ends[1][todo])
         j = _choose_neurons(lo, hi, score, phases)
         if bool((j < 0).any()):
             stats["stopped"] = "nothing to split"  # a subdomain with every unstable neuron fixed
@@ -272,6 +427,10 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
         active[rows, j] = 1
         inactive[rows, j] = -1
         frontier = torch.cat([frontier, inactive, active])
+        if warm_start:
+            if warm is None:
+                warm = (torch.zeros(0, H), torch.zeros(0, R, H))
+            warm = (torch.cat([warm[0], ends[0], ends[0]]), torch.cat([warm[1], ends[1], ends[1]]))
         created += n
         stats["splits"] += n
         stats["max_open"] = max(stats["max_open"], frontier.shape[0])

@@ -10,7 +10,7 @@ from hypothesis import given, settings, strategies as st
 import reach
 from reach import Box, LinearProperty
 from reach.domains.deeppoly import DeepPoly
-from reach.relu_bab import hidden_widths, split_given
+from reach.relu_bab import hidden_widths, split_given, tighten_hidden
 from reach.testing import network_and_box, random_network
 from tests.profiles import examples
 
@@ -24,16 +24,21 @@ def _at_most(net, box, t):  # the property y_0 <= t (unsafe: y_0 >= t), as VNN-L
 CASES = [([3, 8, 8, 1], 0.5), ([5, 12, 12, 1], 0.3), ([6, 16, 8, 8, 1], 0.25), ([8, 10, 10, 1], 0.3)]
 
 
+# the search's options: as shipped, and each of its bound improvements switched off
+OPTIONS = [{}, {"warm_start": False}, {"optimise_hidden": 0}, {"optimise": 0, "optimise_hidden": 0}]
+
+
+@pytest.mark.parametrize("options", OPTIONS, ids=["default", "cold", "no-hidden", "plain"])
 @pytest.mark.parametrize("widths,radius", CASES)
-def test_relu_bab_agrees_with_the_exact_reference(widths, radius):
+def test_relu_bab_agrees_with_the_exact_reference(widths, radius, options):
     net = random_network(widths, seed=sum(widths))
     c = torch.from_numpy(np.random.default_rng(1).standard_normal(widths[0]))
     box = Box(c - radius, c + radius)
     ex = reach.exact_bounds(net, box, bigm="deeppoly")
     lo, hi = float(ex.lower[0]), float(ex.upper[0])
-    safe = reach.check(net, box, _at_most(net, box, hi + 0.05 * (hi - lo)), split="relu", max_leaves=20_000)
+    safe = reach.check(net, box, _at_most(net, box, hi + 0.05 * (hi - lo)), split="relu", max_leaves=20_000, **options)
     assert safe.verdict == "holds", safe.stats
-    bad = reach.check(net, box, _at_most(net, box, hi - 0.2 * (hi - lo)), split="relu", max_leaves=20_000)
+    bad = reach.check(net, box, _at_most(net, box, hi - 0.2 * (hi - lo)), split="relu", max_leaves=20_000, **options)
     assert bad.verdict == "violated", bad.stats
     assert float(bad.output[0]) > hi - 0.2 * (hi - lo) and bool(box.contains(bad.counterexample))
 
@@ -93,6 +98,48 @@ def test_subdomain_bounds_contain_every_point_that_satisfies_the_splits(case, se
         assert bool(((y >= lower) & (y <= upper)).all()), (
             f"{ev} output outside the subdomain's bounds: {y[~((y >= lower) & (y <= upper)).all(dim=1)][:3]} "
             f"not in [{lower}, {upper}]")
+
+
+@settings(max_examples=examples(40))
+@given(network_and_box(min_depth=3, max_depth=5, max_width=16, max_input_dim=6), st.integers(0, 2**31 - 1),
+       st.sampled_from([torch.float64, torch.float32]))
+def test_tightened_hidden_bounds_contain_every_pre_activation(case, seed, dtype):
+    """tighten_hidden's bounds lie within DeepPoly's and still contain the pre-activations of
+    sampled points and of the box's vertices, as the network evaluates them in float32 and
+    float64."""
+    net, box = case
+    one = Box(box.lower.unsqueeze(0), box.upper.unsqueeze(0))
+    dom = DeepPoly(dtype=dtype)
+    res = dom.run(net, one)
+    known = tighten_hidden(dom, net, one, res.layer_bounds, iters=10)
+    relu = [k for k, layer in enumerate(net.layers) if layer.relu]
+    assert [k for k, b in enumerate(known) if b is not None] == relu
+    for k in relu:
+        assert bool((known[k][0] >= res.layer_bounds[k][0].double()).all() & (known[k][1] <= res.layer_bounds[k][1].double()).all())
+    gen = torch.Generator().manual_seed(seed)
+    x = box.sample(2048, gen).reshape(-1, box.dim)
+    n = box.dim
+    if n <= 6:  # and every vertex
+        bits = ((torch.arange(2**n).unsqueeze(1) >> torch.arange(n)) & 1).bool()
+        x = torch.cat([x, torch.where(bits, box.upper, box.lower)])
+    lo = torch.cat([known[k][0][0] for k in relu])
+    hi = torch.cat([known[k][1][0] for k in relu])
+    for ev in (torch.float64, torch.float32):
+        z, _ = _pre_activations(net, x.to(ev))
+        z = z.double()
+        bad = (z < lo) | (z > hi)
+        assert not bad.any(), f"{ev}: {int(bad.sum())} pre-activations outside the tightened bounds"
+
+
+def test_tightened_hidden_bounds_are_tighter_where_deeppoly_is_loose():
+    net = random_network([6, 24, 24, 24, 1], seed=3)
+    box = Box(torch.full((1, 6), -0.5, dtype=torch.float64), torch.full((1, 6), 0.5, dtype=torch.float64))
+    dom = DeepPoly()
+    res = dom.run(net, box)
+    known = tighten_hidden(dom, net, box, res.layer_bounds, iters=30)
+    width = lambda b: float((b[1] - b[0]).sum())  # noqa: E731
+    assert width(known[2]) < 0.95 * width(res.layer_bounds[2]), (width(known[2]), width(res.layer_bounds[2]))
+    assert width(known[0]) == width(res.layer_bounds[0])  # the first layer's are left as they are
 
 
 def _needs_relu_splits(fraction=0.1):
