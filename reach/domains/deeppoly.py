@@ -547,8 +547,10 @@ class DeepPoly(Domain):
                         linear = LinearBounds(-lam[:, R:], -a[:, R:], lam[:, :R], a[:, :R])
             if given is not None and given[k] is not None:
                 g_lo, g_hi = given[k]
-                z_lo = torch.maximum(z_lo, g_lo.to(device=z_lo.device, dtype=self.dtype))
-                z_hi = torch.minimum(z_hi, g_hi.to(device=z_hi.device, dtype=self.dtype))
+                # in this dtype, rounded outward (float64 bounds given to a float32 DeepPoly)
+                g = Box(g_lo.to(z_lo.device), g_hi.to(z_lo.device), _check=False).to(self.dtype)
+                z_lo = torch.maximum(z_lo, g.lower)
+                z_hi = torch.minimum(z_hi, g.upper)
                 tightened = k > 0  # layer 0's given bounds start the interval chain too
                 crossed = (z_lo > z_hi).any(dim=1)
                 if bool(crossed.any()):

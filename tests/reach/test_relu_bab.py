@@ -184,3 +184,18 @@ def test_auto_splits_the_input_for_few_inputs_and_relus_for_many():
     assert reach.check(wide, wbox, _at_most(wide, wbox, 1e6), "interval", split="auto").stats["split"] == "smear"
     with pytest.raises(ValueError, match="needs domain='deeppoly'"):
         reach.check(wide, wbox, _at_most(wide, wbox, 1e6), "interval", split="relu")
+
+
+def test_float64_bounds_given_to_a_float32_deeppoly_are_rounded_outward():
+    """Given bounds tighter than DeepPoly's own reach a float32 DeepPoly rounded outward: the
+    layer's bounds it uses still contain the given float64 interval (round to nearest would cut
+    up to half an ulp off it)."""
+    net = random_network([3, 6, 1], seed=0)
+    box = Box(torch.full((1, 3), -1.0, dtype=torch.float64), torch.full((1, 3), 1.0, dtype=torch.float64))
+    own = DeepPoly(dtype=torch.float64).run(net, box).layer_bounds[0]
+    mid = (own[0] + own[1]) / 2
+    g_lo, g_hi = mid - 0.1 - 1e-9, mid + 0.1 + 1e-9  # inside DeepPoly's own, not float32 numbers
+    assert bool((g_lo.float().double() != g_lo).all())
+    res = DeepPoly(dtype=torch.float32).run(net, box, given=[(g_lo, g_hi), None])
+    lo, hi = res.layer_bounds[0]
+    assert bool((lo.double() <= g_lo).all() & (hi.double() >= g_hi).all())
