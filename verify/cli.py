@@ -626,9 +626,9 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--split", default="auto", type=_split, metavar="SPLIT",
                        help="one of {splits}. input (= smear), longest, smear, sb: split the input box; relu: split "
                             "ReLU phases; auto (default): input for up to 10 inputs, relu above")
-        q.add_argument("--attack-share", type=_share, default=0.5,
-                       help="share of the time for a second, falsification-minded run (interval, longest edge); "
-                            "0 disables")
+        q.add_argument("--attack-share", type=_share, default=0.2,
+                       help="share of the time for a second, falsification-minded run (interval, longest edge; "
+                            "default 0.2); 0 disables")
         q.add_argument("--threads", type=_positive_int, default=1,
                        help="torch threads for the search (default 1: faster on these small networks, see "
                             "docs/verify.md, Threads)")

@@ -60,7 +60,7 @@ class Options:
     domain: str = "deeppoly"
     split: str = "auto"  # reach.bab.CHECK_SPLITS: an input heuristic, "relu" or "auto"
     max_leaves: int = 1_000_000  # leaves (input splitting) or subdomains (relu) per input box
-    attack_share: float = 0.5  # share of each box's time for the falsification-minded second run
+    attack_share: float = 0.2  # share of each box's time for the falsification-minded second run
 
     def __post_init__(self):
         if self.domain not in reach.DOMAINS:
