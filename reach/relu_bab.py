@@ -24,13 +24,14 @@ kept beside the frontier in float32, so the optimisation goes on down the tree i
 restarting at every subdomain.
 
 Hidden layers' bounds (`tighten_hidden`, alpha-CROWN's intermediate bounds), once, over the
-whole box, when DeepPoly alone does not prove it: each unstable neuron's lower and upper bound
-gets its own lower slopes for the ReLUs before it, chosen by Adam steps, then recomputed soundly
-by DeepPoly (one box per neuron bound, so one slope vector each) and intersected with what was
-known; later layers start from the tighter ones. Every subdomain lies in the box, so these
-bounds hold in each: they are intersected into every subdomain's DeepPoly call beside its
-split constraints. (Measured on mnist_fc 256x4 at 0.05, prop 0: 404 unstable neurons at the
-root with DeepPoly, 204 after.)
+whole box, when HIDDEN_AFTER = 4 rounds of bounds and attacks neither prove nor refute the
+property: each unstable neuron's lower and upper bound gets its own lower slopes for the ReLUs
+before it, chosen by Adam steps, then recomputed soundly by DeepPoly (one box per neuron bound,
+so one slope vector each) and intersected with what was known; later layers start from the
+tighter ones. Every subdomain lies in the box, so these bounds hold in each: from the next
+round on they are intersected into every subdomain's DeepPoly call beside its split
+constraints. (Measured on mnist_fc 256x4 at 0.05, prop 0: 404 unstable neurons at the root with
+DeepPoly, 204 after.)
 
 Branching: BaBSR's intercept score (Bunel et al., "Branch and bound for piecewise linear neural
 network verification", JMLR 2020): for an unstable neuron, the amount by which the intercept of
@@ -148,6 +149,9 @@ def _crown_lower(params, x_lo, x_hi, bounds, alpha, beta, signs, minimisers=Fals
     return _back(params, len(params) - 1, params[-1].W.expand(B, -1, -1), params[-1].b.expand(B, -1), x_lo, x_hi,
                  bounds, alpha, beta, signs, minimisers)
 
+
+# rounds of the ReLU search before the hidden layers' bounds are tightened (check_relu)
+HIDDEN_AFTER = 4
 
 # the dtype the optimisers choose slopes and multipliers in: their arithmetic decides nothing
 # (DeepPoly recomputes every bound used soundly in its own dtype), so float32's speed is free
@@ -332,12 +336,13 @@ def default_max_frontier(network: Network, budget_bytes: int = 1 << 28, rows: in
 
 def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier, *, max_leaves: int,
                max_frontier: int | None, timeout: float | None, batch_size: int | None, t0: float,
-               optimise: int = 40, optimise_hidden: int = 20, warm_start: bool = True,
+               optimise: int = 40, optimise_hidden: int = 20, hidden_after: int = HIDDEN_AFTER, warm_start: bool = True,
                **domain_options):
     """The ReLU-splitting search; `check` has validated the arguments. Returns (verdict,
     counterexample, output, stats). `optimise`: Adam steps of the output bound's slopes and
     multipliers per unproved subdomain; `optimise_hidden`: of the hidden layers' bounds
-    (tighten_hidden), once, over the whole box, if DeepPoly alone does not prove it (0: off);
+    (tighten_hidden), once, over the whole box, if `hidden_after` rounds of bounds and attacks
+    neither prove nor refute it (0: off);
     `warm_start`: each child's optimisation starts from its parent's final slopes and
     multipliers (the new split's multipliers at 0) instead of from DeepPoly's choice."""
     spec = network.with_spec(prop.C)
@@ -354,17 +359,6 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
     lo_box, hi_box = input_box.lower.unsqueeze(0), input_box.upper.unsqueeze(0)
     known = None  # bounds every subdomain lies within (tighten_hidden's)
     warm = None  # with warm_start, after the root: (alpha (N, H), beta (N, R, H)) beside the frontier
-    if optimise_hidden > 0:
-        res, *_ = _bound(dom, spec, input_box, frontier)
-        stats["domain_calls"] += 1
-        if not bool((res.extra["infeasible"] | prop.proved_by(res.output.lower)).all()):
-            t = time.perf_counter()
-            known = tighten_hidden(dom, spec, input_box, res.layer_bounds, optimise_hidden,
-                                   deadline=None if timeout is None else t0 + timeout)
-            stats["tighten_hidden_s"] = round(time.perf_counter() - t, 3)
-            stats["unstable_root"] = [int(((l < 0) & (u > 0)).sum()) for (l, u), layer in zip(res.layer_bounds, spec.layers)
-                                      if layer.relu]
-            stats["unstable_tightened"] = [int(((l < 0) & (u > 0)).sum()) for l, u in (b for b in known if b is not None)]
     while frontier.shape[0]:
         if timeout is not None and time.perf_counter() - t0 > timeout:
             stats["stopped"] = "timeout"
@@ -411,6 +405,18 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
         phases, lo, hi, score = phases[todo], lo[todo], hi[todo], score[todo]
         if warm_start:
             ends = (ends[0][todo], ends[1][todo])
+        if optimise_hidden > 0 and known is None and stats["rounds"] >= hidden_after:
+            # still open after a few rounds of bounds and attacks (which refute most sat instances
+            # in a fraction of this pass's time): tighten the hidden layers' bounds once, over the
+            # whole box, so they hold in every subdomain from the next round on
+            t = time.perf_counter()
+            root = _bound(dom, spec, input_box, torch.zeros(1, H, dtype=torch.int8))[0]
+            known = tighten_hidden(dom, spec, input_box, root.layer_bounds, optimise_hidden,
+                                   deadline=None if timeout is None else t0 + timeout)
+            stats["tighten_hidden_s"] = round(time.perf_counter() - t, 3)
+            stats["unstable_root"] = [int(((l < 0) & (u > 0)).sum()) for (l, u), layer in zip(root.layer_bounds, spec.layers)
+                                      if layer.relu]
+            stats["unstable_tightened"] = [int(((l < 0) & (u > 0)).sum()) for l, u in (b for b in known if b is not None)]
         j = _choose_neurons(lo, hi, score, phases)
         if bool((j < 0).any()):
             stats["stopped"] = "nothing to split"  # a subdomain with every unstable neuron fixed

@@ -1,0 +1,84 @@
+"""ReLU branch and bound (`reach.check(split="relu")`) on mnist_fc instances, as shipped and with
+each of its bound improvements switched off: subdomains created, seconds, verdict and the share
+of the search tree closed (`stats["closed"]`), per instance and variant.
+
+    python3 benchmarks/bench_relu_bab.py [--timeout 100] [--threads 1] [--out JSON]
+
+Each instance's first input box and its property, from $VNNCOMP2022_DIR/mnist_fc (default
+../shared/data/vnncomp2022/mnist_fc), as `verify vnnlib` reads them; the search alone, without
+verify's time split between a proving and a falsifying run. Variants (keyword arguments of
+`reach.check`): "shipped" (the defaults), "no hidden" (optimise_hidden=0), "cold"
+(warm_start=False) and "plain" (optimise=20, optimise_hidden=0, warm_start=False: the search as
+it was before c975c1d, except that its choices now run in float32).
+Prints a table and writes JSON (default benchmarks/results/relu_bab.json) with the commit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import reach  # noqa: E402
+from bench_vnncomp import commit, data_dir  # noqa: E402
+from reach.files import atomic_write_text  # noqa: E402
+from reach.onnx import load_onnx  # noqa: E402
+from reach.vnnlib import read_vnnlib  # noqa: E402
+
+INSTANCES = [("256x4", "prop_8_0.03"), ("256x4", "prop_11_0.05"), ("256x4", "prop_6_0.05"), ("256x4", "prop_0_0.05")]
+VARIANTS = {"shipped": {}, "no hidden": {"optimise_hidden": 0}, "cold": {"warm_start": False},
+            "plain": {"optimise": 20, "optimise_hidden": 0, "warm_start": False}}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--timeout", type=float, default=100.0, help="seconds per search (default 100)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    ap.add_argument("--out", help="JSON (default benchmarks/results/relu_bab.json)")
+    args = ap.parse_args(argv)
+    if args.timeout <= 0 or args.threads < 1:
+        print(f"--timeout must be > 0 and --threads >= 1, got {args.timeout} and {args.threads}", file=sys.stderr)
+        return 2
+    data = data_dir("mnist_fc")
+    if not (data / "onnx").is_dir():
+        print(f"mnist_fc: no {data / 'onnx'} (set VNNCOMP2022_DIR)", file=sys.stderr)
+        return 2
+    torch.set_num_threads(args.threads)
+    code_version, load0, rows = commit(), os.getloadavg(), []
+    print(f"{'instance':<22} {'variant':<10} {'verdict':<9} {'subdomains':>10} {'seconds':>8} {'closed':>7}")
+    for model, prop in INSTANCES:
+        net = load_onnx(data / "onnx" / f"mnist-net_{model}.onnx.gz")
+        box, polys = read_vnnlib(data / "vnnlib" / f"{prop}.vnnlib.gz").cases[0]
+        target = reach.LinearProperty(polys)
+        for name, kw in VARIANTS.items():
+            t = time.perf_counter()
+            r = reach.check(net, box, target, "deeppoly", split="relu", timeout=args.timeout, max_leaves=10**7, **kw)
+            row = {"model": model, "property": prop, "variant": name, "options": kw, "verdict": r.verdict,
+                   "subdomains": int(r.stats["leaves"]), "seconds": round(time.perf_counter() - t, 2),
+                   "closed": round(float(r.stats["closed"]), 4),
+                   "unstable_root": r.stats.get("unstable_root"), "unstable_tightened": r.stats.get("unstable_tightened")}
+            rows.append(row)
+            print(f"{model + ' ' + prop:<22} {name:<10} {r.verdict:<9} {row['subdomains']:>10} {row['seconds']:>8.2f} "
+                  f"{row['closed']:>7.3f}", flush=True)
+    load1 = os.getloadavg()
+    print(f"load average (1, 5, 15 min): start {tuple(round(x, 2) for x in load0)}, end "
+          f"{tuple(round(x, 2) for x in load1)}; {os.cpu_count()} CPUs; torch threads {args.threads}")
+    out = Path(args.out or ROOT / "benchmarks" / "results" / "relu_bab.json")
+    command = " ".join(["python3", "benchmarks/bench_relu_bab.py", *(argv if argv is not None else sys.argv[1:])])
+    atomic_write_text(out, json.dumps({"command": command, "commit": code_version, "timeout": args.timeout,
+                                       "torch_threads": args.threads, "load_start": load0, "load_end": load1,
+                                       "rows": rows}, indent=1) + "\n")
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
