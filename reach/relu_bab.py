@@ -159,7 +159,7 @@ CHOICE = torch.float32
 
 
 def tighten_hidden(dom: DeepPoly, spec: Network, input_box: Box, layer_bounds, iters: int = 20, lr: float = 0.1,
-                   deadline: float | None = None, chunk: int = 64):
+                   deadline: float | None = None, chunk: int = 64, budget_bytes: int = 1 << 28):
     """Sound, tighter pre-activation bounds of the hidden layers over the whole input box
     (alpha-CROWN's intermediate bounds): layer by layer from the second ReLU layer on, each
     unstable neuron's lower and upper bound gets its own lower slopes for the ReLUs before it,
@@ -169,7 +169,9 @@ def tighten_hidden(dom: DeepPoly, spec: Network, input_box: Box, layer_bounds, i
     Every later layer's bounds then start from the tighter ones. `layer_bounds`: a DeepPoly
     result's, batch of one. Returns `given` for DeepPoly.run: (lower, upper) of shape (1, n_k)
     per ReLU layer, None elsewhere. Sound for any slopes: an unfinished optimisation (the
-    `deadline`, perf_counter seconds) only leaves bounds looser."""
+    `deadline`, perf_counter seconds) only leaves bounds looser. Memory: the rows are optimised
+    in passes of at most `budget_bytes` (all at once on mnist_fc's networks), and bounded
+    soundly `chunk` boxes at a time."""
     params = spec.params(CHOICE)
     bounds = [(l.detach().double().clone(), u.detach().double().clone()) for l, u in layer_bounds]
     relu = [k for k, layer in enumerate(spec.layers) if layer.relu]
@@ -186,34 +188,41 @@ def tighten_hidden(dom: DeepPoly, spec: Network, input_box: Box, layer_bounds, i
         W64 = torch.cat([layer.W[rows], -layer.W[rows]])  # lower bounds of z and of -z (exact negation)
         b64 = torch.cat([layer.b[rows], -layer.b[rows]])
         W, b = W64.to(CHOICE), b64.to(CHOICE)
-        alpha = [((bounds[i][1] > -bounds[i][0]).to(CHOICE).expand(2 * k, -1).unsqueeze(0).clone().requires_grad_(True)
-                  if i < m and params[i].relu else None) for i in range(len(params))]
         chosen_over = [(lo_.to(CHOICE), hi_.to(CHOICE)) for lo_, hi_ in bounds]
-        opt = torch.optim.Adam([a for a in alpha if a is not None], lr=lr)
-        for _ in range(iters):
-            if deadline is not None and time.perf_counter() > deadline:
-                break
-            with torch.enable_grad():
-                loss = -_back(params, m, W.unsqueeze(0), b.unsqueeze(0), x_lo, x_hi, chosen_over, alpha).sum()
-                opt.zero_grad()
-                loss.backward()
-            opt.step()
-            with torch.no_grad():
-                for a in alpha:
-                    if a is not None:
-                        a.clamp_(0, 1)
+        # rows per optimisation pass: their slopes, gradients, Adam's moments and the chain's
+        # temporaries (about 8 numbers per row and neuron) within `budget_bytes`
+        per_row = 8 * 4 * (sum(params[i].n_out for i in range(m) if params[i].relu) + spec.input_dim)
+        block = max(1, budget_bytes // per_row)
         sound = torch.empty(2 * k, dtype=torch.float64)
-        for r0 in range(0, 2 * k, chunk):  # one box per row, so each row has its own slopes
-            r1 = min(2 * k, r0 + chunk)
-            cut = Network(spec.layers[:m] + [Affine(W64[r0:r1], b64[r0:r1], False)])
-            c = r1 - r0
-            box = Box(input_box.lower.reshape(1, -1).expand(c, -1), input_box.upper.reshape(1, -1).expand(c, -1),
-                      _check=False)
-            given = [(lo_.expand(c, -1), hi_.expand(c, -1)) for lo_, hi_ in bounds[:m]] + [None]
-            slopes = [None if a is None else a.detach()[0, r0:r1].double() for a in alpha[:m]] + [None]
-            with torch.no_grad():
-                out = dom.run(cut, box, given=given, alpha=slopes, output_only=True)
-            sound[r0:r1] = out.output.lower.diagonal().double()
+        for q0 in range(0, 2 * k, block):
+            q1 = min(2 * k, q0 + block)
+            alpha = [((bounds[i][1] > -bounds[i][0]).to(CHOICE).expand(q1 - q0, -1).unsqueeze(0).clone()
+                      .requires_grad_(True) if i < m and params[i].relu else None) for i in range(len(params))]
+            opt = torch.optim.Adam([a for a in alpha if a is not None], lr=lr)
+            for _ in range(iters):
+                if deadline is not None and time.perf_counter() > deadline:
+                    break
+                with torch.enable_grad():
+                    loss = -_back(params, m, W[q0:q1].unsqueeze(0), b[q0:q1].unsqueeze(0), x_lo, x_hi, chosen_over,
+                                  alpha).sum()
+                    opt.zero_grad()
+                    loss.backward()
+                opt.step()
+                with torch.no_grad():
+                    for a in alpha:
+                        if a is not None:
+                            a.clamp_(0, 1)
+            for r0 in range(q0, q1, chunk):  # one box per row, so each row has its own slopes
+                r1 = min(q1, r0 + chunk)
+                cut = Network(spec.layers[:m] + [Affine(W64[r0:r1], b64[r0:r1], False)])
+                c = r1 - r0
+                box = Box(input_box.lower.reshape(1, -1).expand(c, -1), input_box.upper.reshape(1, -1).expand(c, -1),
+                          _check=False)
+                given = [(lo_.expand(c, -1), hi_.expand(c, -1)) for lo_, hi_ in bounds[:m]] + [None]
+                slopes = [None if a is None else a.detach()[0, r0 - q0 : r1 - q0].double() for a in alpha[:m]] + [None]
+                with torch.no_grad():
+                    out = dom.run(cut, box, given=given, alpha=slopes, output_only=True)
+                sound[r0:r1] = out.output.lower.diagonal().double()
         l, u = l.clone(), u.clone()
         l[0, rows] = torch.maximum(l[0, rows], sound[:k])
         u[0, rows] = torch.minimum(u[0, rows], -sound[k:])

@@ -199,3 +199,18 @@ def test_float64_bounds_given_to_a_float32_deeppoly_are_rounded_outward():
     res = DeepPoly(dtype=torch.float32).run(net, box, given=[(g_lo, g_hi), None])
     lo, hi = res.layer_bounds[0]
     assert bool((lo.double() <= g_lo).all() & (hi.double() >= g_hi).all())
+
+
+def test_tightened_hidden_bounds_do_not_depend_on_the_memory_budget():
+    """Rows optimised in passes of one (a tiny budget) give the bounds of one pass over all: each
+    row's slopes are its own, so the passes only bound memory."""
+    net = random_network([6, 24, 24, 24, 1], seed=3)
+    box = Box(torch.full((1, 6), -0.5, dtype=torch.float64), torch.full((1, 6), 0.5, dtype=torch.float64))
+    dom = DeepPoly()
+    res = dom.run(net, box)
+    whole = tighten_hidden(dom, net, box, res.layer_bounds, iters=10)
+    passes = tighten_hidden(dom, net, box, res.layer_bounds, iters=10, budget_bytes=1, chunk=5)
+    for a, b in zip(whole, passes):
+        if a is not None:
+            torch.testing.assert_close(a[0], b[0], rtol=1e-5, atol=1e-6)
+            torch.testing.assert_close(a[1], b[1], rtol=1e-5, atol=1e-6)
