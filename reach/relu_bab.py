@@ -62,7 +62,7 @@ from .domains.deeppoly import DeepPoly
 from .network import Affine, Network
 from .property import LinearProperty
 
-__all__ = ["check_relu", "relu_batch_size", "split_given"]
+__all__ = ["check_relu", "per_layer", "relu_batch_size", "split_given", "tighten_hidden", "unstable_counts"]
 
 
 def hidden_widths(network: Network) -> list[int]:
@@ -77,21 +77,32 @@ def relu_batch_size(network: Network, budget_bytes: int = 1 << 28) -> int:
     return max(1, min(1024, budget_bytes // (3 * 2 * w * w * 8)))
 
 
+def per_layer(flat: torch.Tensor, network: Network, dim: int = 1) -> list:
+    """A tensor over the hidden neurons (H of them along `dim`, layer after layer, as the phase
+    vectors are) as one slice per layer: that layer's neurons for a ReLU layer, None elsewhere."""
+    out, start = [], 0
+    for layer in network.layers:
+        if layer.relu:
+            out.append(flat.narrow(dim, start, layer.W.shape[0]))
+            start += layer.W.shape[0]
+        else:
+            out.append(None)
+    return out
+
+
+def unstable_counts(bounds: list, network: Network) -> list[int]:
+    """Unstable neurons (l < 0 < u) per ReLU layer, from per-layer (lower, upper) bounds."""
+    return [int(((b[0] < 0) & (b[1] > 0)).sum()) for b, layer in zip(bounds, network.layers) if layer.relu]
+
+
 def split_given(network: Network, phases: torch.Tensor, dtype=torch.float64):
     """DeepPoly's `given` for a batch of phase vectors (B, H): per layer, (lower, upper) of
     shape (B, n_k) that are 0 where the split fixes the sign and -inf / +inf elsewhere; None for
     the layers without ReLU (the spec layer, the output)."""
-    given, start = [], 0
     inf = torch.tensor(math.inf, dtype=dtype, device=phases.device)
     zero = torch.zeros((), dtype=dtype, device=phases.device)
-    for layer in network.layers:
-        if not layer.relu:
-            given.append(None)
-            continue
-        n = layer.W.shape[0]
-        s = phases[:, start : start + n]
-        start += n
-        given.append((torch.where(s > 0, zero, -inf), torch.where(s < 0, zero, inf)))
+    given = [None if p is None else (torch.where(p > 0, zero, -inf), torch.where(p < 0, zero, inf))
+             for p in per_layer(phases, network)]
     return given
 
 
@@ -252,29 +263,22 @@ def _optimised(dom: DeepPoly, spec: Network, input_box: Box, phases, res, prop, 
     B = phases.shape[0]
     params = spec.params(CHOICE)
     bounds = [(l.detach().to(CHOICE), u.detach().to(CHOICE)) for l, u in res.layer_bounds]
-    signs, start = [], 0
-    for layer in spec.layers:
-        if layer.relu:
-            n = layer.W.shape[0]
-            signs.append(phases[:, start : start + n].to(CHOICE))
-            start += n
-        else:
-            signs.append(None)
+    signs = [None if p is None else p.to(CHOICE) for p in per_layer(phases, spec)]
     x_lo = input_box.lower.to(CHOICE).expand(B, -1)
     x_hi = input_box.upper.to(CHOICE).expand(B, -1)
     R = params[-1].W.shape[0]
-    alpha, beta, opt_vars, start = [], [], [], 0
+    if init is not None:
+        init_a, init_b = per_layer(init[0], spec), per_layer(init[1], spec, dim=2)
+    alpha, beta, opt_vars = [], [], []
     for k, layer in enumerate(spec.layers):
         if layer.relu:
             l, u = bounds[k]
-            n = l.shape[1]
             if init is None:
                 a = (u > -l).to(CHOICE)  # DeepPoly's adaptive choice to start from
-                b = torch.zeros(B, R, n, dtype=CHOICE)
+                b = torch.zeros(B, R, l.shape[1], dtype=CHOICE)
             else:
-                a = init[0][:, start : start + n].to(CHOICE).clone()
-                b = init[1][:, :, start : start + n].to(CHOICE).clone()
-            start += n
+                a = init_a[k].to(CHOICE).clone()
+                b = init_b[k].to(CHOICE).clone()
             a.requires_grad_(True)
             b.requires_grad_(True)
             opt_vars += [a, b]
@@ -423,9 +427,8 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
             known = tighten_hidden(dom, spec, input_box, root.layer_bounds, optimise_hidden,
                                    deadline=None if timeout is None else t0 + timeout)
             stats["tighten_hidden_s"] = round(time.perf_counter() - t, 3)
-            stats["unstable_root"] = [int(((l < 0) & (u > 0)).sum()) for (l, u), layer in zip(root.layer_bounds, spec.layers)
-                                      if layer.relu]
-            stats["unstable_tightened"] = [int(((l < 0) & (u > 0)).sum()) for l, u in (b for b in known if b is not None)]
+            stats["unstable_root"] = unstable_counts(root.layer_bounds, spec)
+            stats["unstable_tightened"] = unstable_counts(known, spec)
         j = _choose_neurons(lo, hi, score, phases)
         if bool((j < 0).any()):
             stats["stopped"] = "nothing to split"  # a subdomain with every unstable neuron fixed

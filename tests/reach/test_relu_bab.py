@@ -11,7 +11,8 @@ import reach
 from reach import Box, LinearProperty
 from reach.domains.deeppoly import DeepPoly
 from reach.relu_bab import hidden_widths, split_given, tighten_hidden
-from reach.testing import network_and_box, random_network
+from reach.network import Affine, Network
+from reach.testing import check_sound, network_and_box, random_network
 from tests.profiles import examples
 
 
@@ -105,7 +106,8 @@ def test_subdomain_bounds_contain_every_point_that_satisfies_the_splits(case, se
        st.sampled_from([torch.float64, torch.float32]))
 def test_tightened_hidden_bounds_contain_every_pre_activation(case, seed, dtype):
     """tighten_hidden's bounds lie within DeepPoly's and still contain the pre-activations of
-    sampled points and of the box's vertices, as the network evaluates them in float32 and
+    sampled points, the box's vertices and gradient-searched extremes (reach.testing.check_sound
+    on the network cut after each ReLU layer), as the network evaluates them in float32 and
     float64."""
     net, box = case
     one = Box(box.lower.unsqueeze(0), box.upper.unsqueeze(0))
@@ -115,20 +117,13 @@ def test_tightened_hidden_bounds_contain_every_pre_activation(case, seed, dtype)
     relu = [k for k, layer in enumerate(net.layers) if layer.relu]
     assert [k for k, b in enumerate(known) if b is not None] == relu
     for k in relu:
-        assert bool((known[k][0] >= res.layer_bounds[k][0].double()).all() & (known[k][1] <= res.layer_bounds[k][1].double()).all())
-    gen = torch.Generator().manual_seed(seed)
-    x = box.sample(2048, gen).reshape(-1, box.dim)
-    n = box.dim
-    if n <= 6:  # and every vertex
-        bits = ((torch.arange(2**n).unsqueeze(1) >> torch.arange(n)) & 1).bool()
-        x = torch.cat([x, torch.where(bits, box.upper, box.lower)])
-    lo = torch.cat([known[k][0][0] for k in relu])
-    hi = torch.cat([known[k][1][0] for k in relu])
-    for ev in (torch.float64, torch.float32):
-        z, _ = _pre_activations(net, x.to(ev))
-        z = z.double()
-        bad = (z < lo) | (z > hi)
-        assert not bad.any(), f"{ev}: {int(bad.sum())} pre-activations outside the tightened bounds"
+        lo, hi = known[k]
+        assert bool((lo >= res.layer_bounds[k][0].double()).all() & (hi <= res.layer_bounds[k][1].double()).all())
+        layer = net.layers[k]
+        cut = Network(net.layers[:k] + [Affine(layer.W, layer.b, False)])  # output: layer k's pre-activation
+        report = check_sound(cut, box, lambda n, b: Box(lo[0], hi[0], _check=False), seed=seed % 1000,
+                             samples=1024)
+        assert report.ok, f"layer {k}: {report}"
 
 
 def test_tightened_hidden_bounds_are_tighter_where_deeppoly_is_loose():
