@@ -21,6 +21,12 @@ Which targets it may choose from box G_i (`candidates`), in order:
   two boxes (G_a -> G_b -> G_a ...) is what it rules out; `revisit="back"` rules out only the
   box left last (the 2-cycle's step back). The Q-learning bootstrap sees neither (its
   candidates depend on the state alone).
+- with `in_goal_box="stay"` (ours), from the goal's box only the goal's box: the abstract task is
+  done there, and the levels below are sent to g* itself (`goal_box_target`). With the paper's
+  "choose" the greedy choice may leave it for a target updated a few times, whose value (rewards
+  are <= 0, entries start at 0) is still above staying's (PointFall seed 3: -1.41 after 6 updates
+  against -1.45 after 153), and success is measured at the episode's last step. Bootstrap and
+  exploration see the same single candidate, so the goal's box is absorbing for the Commander.
 Greedy ties (siblings of a split share their column) go to the box nearest the task goal.
 
 What the analysis found is `known[i, j]`: +1 reach, -1 no reach, 0 not known. When a box is
@@ -68,6 +74,8 @@ class Commander:
         """The targets allowed from `start` (see the module docstring); never empty. `left`: the
         boxes this episode has left, in the order it left them (read with `revisit` "avoid": all,
         "back": the last)."""
+        if self.cfg.in_goal_box == "stay" and start == goal_box:
+            return np.array([goal_box])
         ok = np.ones(self.n, bool)
         if self.cfg.self_target == "goal_box" and start != goal_box and self.n > 1:
             ok[start] = False

@@ -98,6 +98,8 @@ class CommanderConfig:
                                       # never the box it left last
     self_target: str = "goal_box"     # "goal_box": target the box it is in only when that holds g* (code)
                                       # | "always": any box, its own included
+    in_goal_box: str = "choose"       # from the goal's box: "choose" any target (paper) | "stay": the goal's
+                                      # box only (ours)
     goal_box_target: str = "goal"     # the goal's box as target: "goal": the Tutor (GARA's Controller) is
                                       # sent to g* +- 1 inside it (code) | "centre": its centre (paper Sec. 3.1)
     buffer_size: int = 100_000        # the Commander's transitions, which train F_k
@@ -344,7 +346,7 @@ RULES: dict[type, dict[str, Rule]] = {
         "epsilon_decay": SOFT, "epsilon_schedule": OneOf(("multiplicative", "linear")),
         "reward": OneOf(("paper", "code")), "goal_conditioned": FLAG, "transfer": OneOf(("paper", "code")),
         "step_size": OneOf(("constant", "visits")), "unoccupied_targets": OneOf(("allow", "skip")),
-        "revisit": OneOf(("allow", "avoid", "back")),
+        "revisit": OneOf(("allow", "avoid", "back")), "in_goal_box": OneOf(("choose", "stay")),
         "restrict_exploration": FLAG, "restrict_greedy": FLAG, "avoid_no_reach": FLAG,
         "self_target": OneOf(("goal_box", "always")), "goal_box_target": OneOf(("goal", "centre")),
         "buffer_size": COUNT,
@@ -627,6 +629,7 @@ SOURCES: dict[str, str] = {
     "commander.step_size": "paper App. C.1 (constant lr; \"visits\" is ours)",
     "commander.unoccupied_targets": "paper (any box; \"skip\" is ours)",
     "commander.revisit": "paper (any box; \"avoid\" and \"back\" are ours)",
+    "commander.in_goal_box": "paper (any target; \"stay\" is ours)",
     "commander.gamma": "reference code", "commander.epsilon_start": "paper App. C.1",
     "commander.epsilon_min": "paper App. C.1", "commander.epsilon_decay": "reference code",
     "commander.epsilon_schedule": "reference code (paper: linear)",

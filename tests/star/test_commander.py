@@ -198,3 +198,18 @@ def test_the_agent_hands_the_commander_the_boxes_its_episode_left():
         agent.commander.q[start, :, other] = 10.0       # the greedy choice would go back there
         agent.act(obs, explore=False)
         assert (agent.cmd["target"] == other) == back_again
+
+
+def test_in_goal_box_stay_keeps_the_goal_box_as_the_only_target():
+    # In the goal's box 3, a target updated a few times (box 1, near 0) beats staying (-1.45):
+    # with the paper's "choose" the greedy choice leaves, with "stay" it cannot, and neither can
+    # the random choice or the bootstrap; elsewhere nothing changes.
+    for mode, want in (("choose", 1), ("stay", 3)):
+        c = Commander(4, CommanderConfig(goal_conditioned=False, in_goal_box=mode, epsilon_start=1.0))
+        c.q[3, 0] = [-9.0, -1.41, -9.0, -1.45]
+        assert c.greedy(3, goal_box=3) == want
+        assert (set(c.select(3, 3) for _ in range(50)) == {3}) == (mode == "stay")
+        c.q[0, 0] = [-5.0, -5.0, -5.0, -5.0]
+        c.update(0, 3, 2, reward=0.0, next_start=3, done=False)
+        assert c.q[0, 0, 2] == pytest.approx(0.01 * (0.99 * c.q[3, 0, want] + 5.0) - 5.0)
+        assert list(c.candidates(0, goal_box=3)) == [1, 2, 3]
