@@ -27,6 +27,12 @@ Which targets it may choose from box G_i (`candidates`), in order:
   are <= 0, entries start at 0) is still above staying's (PointFall seed 3: -1.41 after 6 updates
   against -1.45 after 153), and success is measured at the episode's last step. Bootstrap and
   exploration see the same single candidate, so the goal's box is absorbing for the Commander.
+With `untried="skip"` (ours), the greedy choice passes over targets whose entry was never updated
+from this state, where another was: with rewards <= 0 an untried entry's initial 0 beats every
+real value, so the greedy Commander picks the least tried target, not the best (PointFall seed 2
+with `in_goal_box="stay"`, next to the goal's box: every untried target at 0 beats the goal's box
+at -0.01 after 4 updates, and the evaluation cycles back over the bridge). "skip_eval" does so in
+evaluation only, leaving training's greedy choices their optimism (which explores).
 Greedy ties (siblings of a split share their column) go to the box nearest the task goal.
 
 What the analysis found is `known[i, j]`: +1 reach, -1 no reach, 0 not known. When a box is
@@ -102,10 +108,15 @@ class Commander:
                 return np.flatnonzero(some)
         return np.flatnonzero(ok)
 
-    def greedy(self, start: int, goal_box: int, tiebreak=None, left=()) -> int:
+    def greedy(self, start: int, goal_box: int, tiebreak=None, left=(), evaluating: bool = False) -> int:
         """argmax of Q over the candidates; ties go to the smallest `tiebreak` (n,) value (the
-        distance of each box to the task goal), then to the lowest index."""
+        distance of each box to the task goal), then to the lowest index. With `untried="skip"`
+        (or "skip_eval" and `evaluating`), over the candidates whose entry Q-learning has updated,
+        where there are any."""
         cand = self.candidates(start, goal_box, self.cfg.restrict_greedy, left)
+        if self.cfg.untried == "skip" or (self.cfg.untried == "skip_eval" and evaluating):
+            tried = cand[self.updates[start, self._g(goal_box), cand] > 0]
+            cand = tried if len(tried) else cand
         vals = self.q[start, self._g(goal_box), cand]
         best = cand[vals >= vals.max() - 1e-12 * max(1.0, abs(vals.max()))]
         if tiebreak is not None and len(best) > 1:
@@ -115,7 +126,7 @@ class Commander:
     def select(self, start: int, goal_box: int, explore: bool = True, tiebreak=None, left=()) -> int:
         if explore and self.rng.random() < self.epsilon:
             return int(self.rng.choice(self.candidates(start, goal_box, self.cfg.restrict_exploration, left)))
-        return self.greedy(start, goal_box, tiebreak, left)
+        return self.greedy(start, goal_box, tiebreak, left, evaluating=not explore)
 
     # ----------------------------------------------------------------------------- learning
     def update(self, start: int, goal_box: int, target: int, reward: float, next_start: int, done: bool) -> float:

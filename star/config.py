@@ -100,6 +100,9 @@ class CommanderConfig:
                                       # | "always": any box, its own included
     in_goal_box: str = "choose"       # from the goal's box: "choose" any target (paper) | "stay": the goal's
                                       # box only (ours)
+    untried: str = "value"            # greedy choice: "value": an entry never updated counts with its initial 0
+                                      # (paper) | "skip": only updated entries, where any | "skip_eval": so
+                                      # in evaluation only (ours)
     goal_box_target: str = "goal"     # the goal's box as target: "goal": the Tutor (GARA's Controller) is
                                       # sent to g* +- 1 inside it (code) | "centre": its centre (paper Sec. 3.1)
     buffer_size: int = 100_000        # the Commander's transitions, which train F_k
@@ -347,6 +350,7 @@ RULES: dict[type, dict[str, Rule]] = {
         "reward": OneOf(("paper", "code")), "goal_conditioned": FLAG, "transfer": OneOf(("paper", "code")),
         "step_size": OneOf(("constant", "visits")), "unoccupied_targets": OneOf(("allow", "skip")),
         "revisit": OneOf(("allow", "avoid", "back")), "in_goal_box": OneOf(("choose", "stay")),
+        "untried": OneOf(("value", "skip", "skip_eval")),
         "restrict_exploration": FLAG, "restrict_greedy": FLAG, "avoid_no_reach": FLAG,
         "self_target": OneOf(("goal_box", "always")), "goal_box_target": OneOf(("goal", "centre")),
         "buffer_size": COUNT,
@@ -630,6 +634,7 @@ SOURCES: dict[str, str] = {
     "commander.unoccupied_targets": "paper (any box; \"skip\" is ours)",
     "commander.revisit": "paper (any box; \"avoid\" and \"back\" are ours)",
     "commander.in_goal_box": "paper (any target; \"stay\" is ours)",
+    "commander.untried": "paper (Q-learning's argmax; \"skip\" and \"skip_eval\" are ours)",
     "commander.gamma": "reference code", "commander.epsilon_start": "paper App. C.1",
     "commander.epsilon_min": "paper App. C.1", "commander.epsilon_decay": "reference code",
     "commander.epsilon_schedule": "reference code (paper: linear)",

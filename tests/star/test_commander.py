@@ -213,3 +213,16 @@ def test_in_goal_box_stay_keeps_the_goal_box_as_the_only_target():
         c.update(0, 3, 2, reward=0.0, next_start=3, done=False)
         assert c.q[0, 0, 2] == pytest.approx(0.01 * (0.99 * c.q[3, 0, want] + 5.0) - 5.0)
         assert list(c.candidates(0, goal_box=3)) == [1, 2, 3]
+
+
+def test_untried_skip_passes_over_entries_never_updated():
+    # Next to the goal's box 3, the goal's box was tried 4 times (-0.01) and box 2 never (0.0):
+    # the paper's argmax takes the untried 0; "skip" the best tried entry, "skip_eval" only when
+    # evaluating; with nothing tried, the untried entries are all there is.
+    for mode, train_want, eval_want in (("value", 2, 2), ("skip", 3, 3), ("skip_eval", 2, 3)):
+        c = Commander(4, CommanderConfig(goal_conditioned=False, untried=mode, epsilon_start=0.0))
+        assert c.select(1, 3, explore=False) == 0           # nothing tried: lowest index of the 0s
+        c.q[1, 0] = [-2.0, 0.0, 0.0, -0.01]
+        c.updates[1, 0] = [3, 0, 0, 4]
+        assert c.select(1, 3, explore=True) == train_want
+        assert c.select(1, 3, explore=False) == eval_want
