@@ -35,6 +35,12 @@ at -0.01 after 4 updates, and the evaluation cycles back over the bridge). "skip
 evaluation only, leaving training's greedy choices their optimism (which explores).
 Greedy ties (siblings of a split share their column) go to the box nearest the task goal.
 
+With `replay=M` (ours), each decision is followed by M Q-learning updates on past decisions drawn
+at random (the agent keeps them as states, not box indices, so that they read the same in a
+refined partition): the point twins' 80,000 steps are about 2,700 decisions over a table of
+(boxes x goal boxes x targets), so with online updates alone most entries are updated a few times
+and their values say more about how often they were tried than about where they lead.
+
 What the analysis found is `known[i, j]`: +1 reach, -1 no reach, 0 not known. When a box is
 split, the Q-table grows and is transferred (paper App. C.2; the reference code's rule is
 `transfer="code"`).
@@ -45,7 +51,7 @@ import numpy as np
 
 from .config import CommanderConfig
 
-__all__ = ["Commander", "REACH", "NO_REACH", "UNKNOWN"]
+__all__ = ["Commander", "PastDecisions", "REACH", "NO_REACH", "UNKNOWN"]
 
 CODE_FILL = -1000.0  # the reference code's value for new Q entries
 REACH, NO_REACH, UNKNOWN = 1, -1, 0
@@ -145,6 +151,12 @@ class Commander:
         self.q[start, g, target] += self._step(self.updates[start, g, target]) * td
         return float(td)
 
+    def replay(self, starts, goal_boxes, targets, rewards, next_starts) -> None:
+        """Q-learning updates on stored transitions, one after another (`commander.replay`): the
+        same step as `update`, on the Commander's past decisions read in today's partition."""
+        for s, g, t, r, n in zip(starts, goal_boxes, targets, rewards, next_starts):
+            self.update(int(s), int(g), int(t), float(r), int(n), False)
+
     def _step(self, n: int) -> float:
         """The step of an entry's n-th update: lr, or with `step_size="visits"` max(lr, 1/n), so
         that an entry updated a few times holds the mean of its targets rather than a few lr-sized
@@ -216,4 +228,60 @@ class Commander:
         # absent in older checkpoints: every box counts as occupied (what "allow" assumes)
         self.occupied = np.array(s["occupied"], np.int64) if "occupied" in s else np.ones(self.n, np.int64)
         self.epsilon = float(s["epsilon"])
+        self.rng.bit_generator.state = s["rng"]
+
+
+class PastDecisions:
+    """The Commander's past decisions for `replay`, as states: psi where the decision began and
+    where its window ended, the task goal, the target box's uid (stable across splits) and the
+    window's best extrinsic reward (`reward="code"`). A ring of `capacity`."""
+
+    def __init__(self, capacity: int, d: int, goal_dim: int, seed: int = 0):
+        self.capacity = capacity
+        self.psi = np.zeros((capacity, d))
+        self.psi_next = np.zeros((capacity, d))
+        self.goal = np.zeros((capacity, goal_dim))
+        self.target_uid = np.full(capacity, -1, np.int64)
+        self.best = np.zeros(capacity)
+        self.ptr = self.size = 0
+        self.rng = np.random.default_rng(seed)
+
+    def add(self, psi, psi_next, goal, target_uid: int, best: float) -> None:
+        i = self.ptr
+        self.psi[i], self.psi_next[i], self.goal[i] = psi, psi_next, goal
+        self.target_uid[i], self.best[i] = target_uid, best
+        self.ptr, self.size = (i + 1) % self.capacity, min(self.size + 1, self.capacity)
+
+    def sample(self, n: int, partition, goal_point, reward: str):
+        """`n` decisions drawn uniformly, read in `partition`: (starts, goal boxes, targets,
+        rewards, next starts), without those whose target box has since been split (what a
+        decision toward the parent says about each child is not known). `goal_point(goals)`
+        (m, d) places task goals in psi space (the other coordinates at the psi box's centre),
+        as the agent's goal box is found."""
+        idx = self.rng.integers(0, self.size, n)
+        order = np.argsort(partition.uids)
+        sorted_uids = partition.uids[order]
+        pos = np.clip(np.searchsorted(sorted_uids, self.target_uid[idx]), 0, len(order) - 1)
+        keep = sorted_uids[pos] == self.target_uid[idx]
+        idx, targets = idx[keep], order[pos[keep]]
+        starts, nxt = partition.lookup(self.psi[idx]), partition.lookup(self.psi_next[idx])
+        goals = self.goal[idx]
+        gboxes = partition.lookup(goal_point(goals))
+        if reward == "code":
+            r = self.best[idx]
+        else:  # paper: -(distance from g* to the box the window ended in), as Partition.distance_to
+            k = goals.shape[1]
+            lo, hi = partition.lowers[nxt, :k], partition.uppers[nxt, :k]
+            gap = np.maximum(np.maximum(lo - goals, goals - hi), 0.0)
+            r = -np.sqrt((gap * gap).sum(-1))
+        return starts, gboxes, targets, r, nxt
+
+    def state_dict(self) -> dict:
+        return {k: getattr(self, k).copy() for k in ("psi", "psi_next", "goal", "target_uid", "best")} | {
+            "ptr": self.ptr, "size": self.size, "rng": self.rng.bit_generator.state}
+
+    def load_state_dict(self, s: dict) -> None:
+        for k in ("psi", "psi_next", "goal", "target_uid", "best"):
+            setattr(self, k, np.array(s[k]))
+        self.ptr, self.size = int(s["ptr"]), int(s["size"])
         self.rng.bit_generator.state = s["rng"]

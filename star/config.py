@@ -106,6 +106,9 @@ class CommanderConfig:
     goal_box_target: str = "goal"     # the goal's box as target: "goal": the Tutor (GARA's Controller) is
                                       # sent to g* +- 1 inside it (code) | "centre": its centre (paper Sec. 3.1)
     buffer_size: int = 100_000        # the Commander's transitions, which train F_k
+    replay: int = 0                   # Q-learning updates on past decisions after each decision (0: online
+                                      # only, paper; ours)
+    replay_size: int = 20_000         # the past decisions kept for `replay`
     initial_cuts: str = ""            # the initial partition's grid per psi dim, e.g. "x=-4,4,12; y=-4,8,20"
                                       # (ends = the psi box's); "": the env's own (envs/spec.py)
 
@@ -350,7 +353,7 @@ RULES: dict[type, dict[str, Rule]] = {
         "reward": OneOf(("paper", "code")), "goal_conditioned": FLAG, "transfer": OneOf(("paper", "code")),
         "step_size": OneOf(("constant", "visits")), "unoccupied_targets": OneOf(("allow", "skip")),
         "revisit": OneOf(("allow", "avoid", "back")), "in_goal_box": OneOf(("choose", "stay")),
-        "untried": OneOf(("value", "skip", "skip_eval")),
+        "untried": OneOf(("value", "skip", "skip_eval")), "replay": COUNT0, "replay_size": COUNT,
         "restrict_exploration": FLAG, "restrict_greedy": FLAG, "avoid_no_reach": FLAG,
         "self_target": OneOf(("goal_box", "always")), "goal_box_target": OneOf(("goal", "centre")),
         "buffer_size": COUNT,
@@ -645,6 +648,7 @@ SOURCES: dict[str, str] = {
     "refine.split_mode": "paper Sec. 3.2 (reaching part and rest; merged as the code does)",
     "refine.min_support": "reference code", "refine.reanalyse": "reference code (each pair once)",
     "commander.buffer_size": "paper App. C.1",
+    "commander.replay": "paper (online updates; replay is ours)", "commander.replay_size": "ours",
     "commander.initial_cuts": "ours (the env's grid, envs/spec.py; paper, Initialisation of the abstraction: visited vs unvisited)",
     "forward_model.hidden": "paper App. C.3", "forward_model.lr": T2,
     "forward_model.batch_size": T2, "forward_model.epochs": T2, "forward_model.min_pair_steps": T2,

@@ -22,7 +22,7 @@ from typing import Protocol
 
 import numpy as np
 
-from ..commander import Commander
+from ..commander import Commander, PastDecisions
 from ..config import Config
 from ..controller import Controller
 from ..device import torch_device
@@ -68,6 +68,8 @@ class HierarchicalAgent:
             self.commander = Commander(len(self.partition), cfg.commander, seed)
             self.store = TransitionStore(cfg.commander.buffer_size, self.d)
             self.fm = ForwardModel(self.spec.low, self.spec.high, cfg.forward_model, seed)
+            c = cfg.commander
+            self.past = PastDecisions(c.replay_size, self.d, self.spec.goal_dim, seed + 29) if c.replay else None
         if self.use_tutor:
             ctx = 2 * self.d if self.tutor_context == "box" else self.spec.goal_dim
             self.tutor = Tutor(self.obs_dim, ctx, self.psi_idx, self.spec.subgoal_scale, self.l, self.act_dim,
@@ -91,9 +93,13 @@ class HierarchicalAgent:
         self.episode_rows: list[int] = []  # store rows written in this episode
 
     def _goal_box(self) -> int:
-        p = np.array((self.spec.low + self.spec.high) / 2)
-        p[: self.spec.goal_dim] = self.task_goal
-        return self.partition.lookup(p)
+        return int(self.partition.lookup(self._goal_points(self.task_goal[None]))[0])
+
+    def _goal_points(self, goals: np.ndarray) -> np.ndarray:
+        """(m, d) psi points of task goals (m, goal_dim): the other coordinates at the psi box's centre."""
+        p = np.tile((self.spec.low + self.spec.high) / 2, (len(goals), 1))
+        p[:, : self.spec.goal_dim] = goals
+        return p
 
     # ----------------------------------------------------------------------------- acting
     def act(self, obs: np.ndarray, explore: bool = True) -> np.ndarray:
@@ -203,6 +209,10 @@ class HierarchicalAgent:
         else:  # paper: r_ext of the point of N(s) closest to the task goal
             r = -float(self.partition.distance_to(self.task_goal)[nxt])
         self.commander.update(cmd["start"], cmd["gbox"], cmd["target"], r, nxt, False)
+        if self.past is not None:
+            self.past.add(cmd["psi"], psi, self.task_goal, int(self.partition.uids[cmd["target"]]), cmd["best"])
+            self.commander.replay(*self.past.sample(self.cfg.commander.replay, self.partition, self._goal_points,
+                                                    self.cfg.commander.reward))
         self.commander.decay_epsilon()
         if cmd["n"] == self.k:
             j = cmd["target"]
@@ -265,6 +275,8 @@ class HierarchicalAgent:
         if self.use_commander:
             s.update(partition=self.partition.state_dict(), commander=self.commander.state_dict(),
                      store=self.store.state_dict(), fm=self.fm.state_dict())
+            if self.past is not None:
+                s["past"] = self.past.state_dict()
         return s
 
     def load_state_dict(self, s: dict) -> None:
@@ -280,3 +292,5 @@ class HierarchicalAgent:
             self.commander.load_state_dict(s["commander"])
             self.store.load_state_dict(s["store"])
             self.fm.load_state_dict(s["fm"])
+            if self.past is not None and "past" in s:
+                self.past.load_state_dict(s["past"])

@@ -226,3 +226,52 @@ def test_untried_skip_passes_over_entries_never_updated():
         c.updates[1, 0] = [3, 0, 0, 4]
         assert c.select(1, 3, explore=True) == train_want
         assert c.select(1, 3, explore=False) == eval_want
+
+
+def test_past_decisions_are_read_in_the_refined_partition():
+    # Two boxes [0, 1] and [1, 2] on a line; goal 1.8 (in box 1). Decisions: 0.2 -> 1.5 toward
+    # box 1, and 1.5 -> 0.4 toward box 0. After box 0 splits at 0.5 the first decision starts in
+    # child 0 ([0, 0.5]) and the second ends in it; the second's target (box 0's uid) is gone,
+    # so it is dropped; rewards are -distance(goal, the box the window ended in).
+    from star.commander import PastDecisions
+    from star.partition import Partition
+
+    p = Partition([0.0], [2.0], [[0.0], [1.0]], [[1.0], [2.0]])
+    past = PastDecisions(8, 1, 1, seed=0)
+    past.add([0.2], [1.5], [1.8], int(p.uids[1]), -0.3)
+    past.add([1.5], [0.4], [0.3], int(p.uids[0]), -0.1)
+    s, g, t, r, n = past.sample(50, p, lambda goals: goals, "paper")
+    assert len(s) == 50 and set(zip(s, g, t, n)) == {(0, 1, 1, 1), (1, 0, 0, 0)}
+    assert np.allclose(r, 0.0)  # both windows ended in the goal's box
+    children = p.split(0, [[0.0], [0.5]], [[0.5], [1.0]])
+    assert children == [0, 2]
+    s, g, t, r, n = past.sample(50, p, lambda goals: goals, "paper")
+    assert 0 < len(s) < 50 and set(zip(s, g, t, n)) == {(0, 1, 1, 1)}
+    s, g, t, r, n = past.sample(50, Partition([0.0], [2.0], [[0.0], [1.0]], [[1.0], [2.0]]),
+                                lambda goals: goals, "code")
+    assert set(r) == {-0.3, -0.1}
+    q = PastDecisions(8, 1, 1, seed=0)
+    q.load_state_dict(past.state_dict())
+    assert [a.tolist() for a in q.sample(5, p, lambda goals: goals, "paper")] == \
+        [a.tolist() for a in past.sample(5, p, lambda goals: goals, "paper")]
+
+
+def test_replay_updates_the_table_from_past_decisions(tmp_path):
+    # A short run with replay: every decision brings `replay` more updates, and a resumed run
+    # replays exactly what the uninterrupted one did (the decisions and their sampler are saved).
+    from star.config import Config
+    from star.train import Trainer
+
+    small = {"controller.hidden": (32, 32), "tutor.hidden": (32, 32), "controller.batch_size": 64,
+             "tutor.batch_size": 32, "run.eval_every": 500, "run.eval_episodes": 1, "run.start_steps": 300,
+             "run.checkpoint_every": 500, "commander.replay": 8}
+    cfg = lambda steps, **kw: Config.for_env("PointMaze-v0", "star").override({**small, "run.steps": steps, **kw})
+    plain = Trainer(cfg(900, **{"commander.replay": 0}), tmp_path / "plain", progress=False, tensorboard=False).learn()
+    full = Trainer(cfg(900), tmp_path / "full", progress=False, tensorboard=False).learn()
+    online = plain.agent.commander.updates.sum()
+    assert full.agent.past.size == online and plain.agent.past is None
+    assert full.agent.commander.updates.sum() == online * 9
+    Trainer(cfg(600), tmp_path / "cut", progress=False, tensorboard=False).learn()
+    resumed = Trainer.resume(tmp_path / "cut", progress=False, steps=900)
+    resumed.learn()
+    assert np.array_equal(full.agent.commander.q, resumed.agent.commander.q)
