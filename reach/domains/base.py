@@ -67,8 +67,9 @@ class Domain:
         return self.run(network, box).output
 
     # ---------------------------------------------------------------- shared helpers
-    def prepare(self, network: Network, box: Box) -> tuple[torch.Tensor, torch.Tensor, torch.Size, torch.Tensor]:
-        """Flatten the batch, convert to the working dtype (outward), widen for float32 inputs.
+    def prepare(self, network: Network, box: Box, widen: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Size, torch.Tensor]:
+        """Flatten the batch, convert to the working dtype (outward), widen for float32 inputs
+        (unless `widen=False`: the caller then applies `self.err.input_bounds` itself).
         Returns (lower, upper) of shape (B, n), the batch shape, and the empty mask (B,)."""
         if not isinstance(box, Box):
             raise TypeError(f"{self.name}: expected a reach.Box, got {type(box).__name__}")
@@ -80,7 +81,8 @@ class Domain:
         # ulp) also covers the rounding of this cast, which is at most u |x| in float32 or float64.
         lo = box.lower.reshape(-1, box.dim).to(self.dtype)
         hi = box.upper.reshape(-1, box.dim).to(self.dtype)
-        lo, hi = self.err.input_bounds(lo, hi)
+        if widen:
+            lo, hi = self.err.input_bounds(lo, hi)
         return lo, hi, box.batch_shape, box.empty.reshape(-1)
 
     def finish(self, lo: torch.Tensor, hi: torch.Tensor, batch_shape, empty) -> Box:
