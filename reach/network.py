@@ -67,7 +67,6 @@ class LayerParams:
     evaluated: bool
     W_pm: torch.Tensor  # (2 out, in): [W; -W], the rows DeepPoly's chains start from (upper and lower)
     b_pm: torch.Tensor  # (2 out,): [b; -b]
-    abs_row_sum: torch.Tensor  # (out,): sum_j |W_ij|, rounded upward (never below the exact sum)
 
     @property
     def n_in(self) -> int:
@@ -87,17 +86,6 @@ def _tensor(x, what: str) -> torch.Tensor:
         except (TypeError, ValueError) as e:
             raise ValueError(f"{what}: not a numeric array ({e})") from None
     return t.clone()
-
-
-def _row_sums_up(W: torch.Tensor) -> torch.Tensor:
-    """sum_j |W_ij| of the cast weights W, in W's dtype, never below the exact sum: summed in
-    float64 (n nonnegative terms: at most gamma_{n-1} below the exact sum), raised by 2 n 2^-53
-    of itself (more than gamma_{n-1} plus the addition's own rounding while n 2^-53 < 1/4), cast
-    to W's dtype (to nearest) and moved one ulp of that dtype up."""
-    s = W.abs().to(torch.float64).sum(1)
-    s = s + s * (W.shape[1] * 2.0 ** -52)
-    s = s.to(W.dtype)
-    return torch.nextafter(s, torch.full_like(s, float("inf")))
 
 
 class Network:
@@ -234,7 +222,7 @@ class Network:
                 b = layer.b.to(device=device, dtype=dtype)
                 WT = W.t().contiguous()
                 cached.append(LayerParams(W, WT, WT.abs(), b, b.abs(), layer.relu, layer.evaluated,
-                                          torch.cat([W, -W]), torch.cat([b, -b]), _row_sums_up(W)))
+                                          torch.cat([W, -W]), torch.cat([b, -b])))
             self._cache[(dtype, device)] = cached
         return cached
 

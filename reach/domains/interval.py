@@ -20,22 +20,9 @@ from .base import Domain, LayerBounds, Result, interval_relu
 __all__ = ["Interval", "interval_affine", "compile_ok"]
 
 
-def row_sum_magnitude(p: LayerParams, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
-    """(sum_j |W_ij|) max_j max(|lo_j|, |hi_j|) + |b_i|, (B, n_out): an upper bound of
-    `Domain.magnitude`'s |W| max(|lo|, |hi|) + |b| without its matrix product (the largest input
-    magnitude of each box for every input), so of |W x + b| over the box. Its own rounding (one
-    product, one sum; the row sums are rounded up) is at most 2u below it, inside the factor 2 of
-    headroom in `ErrorModel.compute_rel`. Looser than the product when the inputs' magnitudes
-    differ, which only widens the error term (relative n u): +0.01% on the benchmark's
-    15-32-32-5 float32 widths."""
-    m = torch.maximum(lo.abs(), hi.abs()).amax(-1, keepdim=True)
-    return m * p.abs_row_sum + p.absb  # two roundings in eager and compiled code alike (addcmul may fuse)
-
-
 def interval_affine(dom: Domain, p: LayerParams, lo: torch.Tensor, hi: torch.Tensor, mag=None) -> LayerBounds:
     """Sound bounds of `W x + b` (plus the network's evaluation error) for x in [lo, hi], (B, n).
-    `mag`, if the caller has it, bounds |W x + b| over the box (`dom.magnitude(p, lo, hi)`);
-    without it the cheaper `row_sum_magnitude` is used."""
+    `mag`, if the caller has it, is `dom.magnitude(p, lo, hi)`."""
     c = (lo + hi) / 2
     r = (hi - lo) / 2
     zc = torch.addmm(p.b, c, p.WT)
@@ -45,7 +32,7 @@ def interval_affine(dom: Domain, p: LayerParams, lo: torch.Tensor, hi: torch.Ten
     # rounding of c, r (<= u |x| each) and of both products, and the network's own error: all
     # bounded by a relative term of |W| m + |b| (reach.rounding)
     if mag is None:
-        mag = row_sum_magnitude(p, lo, hi)
+        mag = dom.magnitude(p, lo, hi)
     err = dom.layer_rel(p) * mag + dom.layer_abs(p)
     return dom.err.outward(zc - zr, zc + zr, err)
 

@@ -175,25 +175,3 @@ def test_bad_dtype_and_non_box():
 
 def test_registry_names():
     assert {"interval", "zonotope", "deeppoly"} <= set(DOMAINS)
-
-
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_row_sum_magnitude_bounds_the_product_magnitude(dtype):
-    """The interval domain's error term is relative to `row_sum_magnitude`, which replaces the
-    product |W| max(|lo|, |hi|) + |b| by the row sums times each box's largest input magnitude:
-    it must bound the product (computed exactly here, in float64 from the cast operands) up to its
-    own two roundings, the slack that `ErrorModel.compute_rel`'s factor 2 leaves for them."""
-    from reach.domains.interval import row_sum_magnitude
-
-    g = torch.Generator().manual_seed(1)
-    for n_in in (1, 5, 50, 300):
-        W = torch.randn(20, n_in, generator=g, dtype=torch.float64) * torch.logspace(-3, 3, n_in, dtype=torch.float64)
-        b = torch.randn(20, generator=g, dtype=torch.float64)
-        p = Network.from_layers([(W, b)]).params(dtype)[0]
-        c = torch.randn(256, n_in, generator=g, dtype=torch.float64) * 10.0 ** torch.randint(-4, 4, (256, 1), generator=g)
-        lo, hi = (c - 0.5).to(dtype), (c + 0.25).to(dtype)
-        m = torch.maximum(lo.abs(), hi.abs()).double()
-        product = m @ p.absWT.double() + p.absb.double()
-        got = row_sum_magnitude(p, lo, hi).double()
-        u = torch.finfo(dtype).eps / 2
-        assert (got >= product * (1 - 2 * u)).all(), (n_in, dtype)

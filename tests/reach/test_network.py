@@ -138,23 +138,3 @@ def test_to_torch_round_trip():
     m = net.to_torch(torch.float64)
     x = torch.randn(7, 3, dtype=torch.float64)
     assert torch.allclose(m(x), net(x))
-
-
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_abs_row_sums_are_never_below_the_exact_sums(dtype):
-    """`LayerParams.abs_row_sum` bounds the interval domain's error term (row_sum_magnitude):
-    it must not fall below the exact sum of |W_ij| of the cast weights, for any row length or
-    spread of magnitudes (exact sums by math.fsum)."""
-    import math
-
-    g = torch.Generator().manual_seed(0)
-    for n_in, scale in [(1, 1.0), (7, 1e-30), (50, 1.0), (784, 1e3), (4096, 1.0)]:
-        W = torch.randn(40, n_in, generator=g, dtype=torch.float64) * scale
-        W[0] = 1.0 / 3.0  # a row of one repeated inexact value: its float sum rounds every step
-        W[1, : n_in // 2] *= 1e12  # huge and small terms in one row
-        net = Network.from_layers([(W, torch.zeros(40, dtype=torch.float64))])
-        p = net.params(dtype)[0]
-        exact = torch.tensor([math.fsum(abs(float(v)) for v in row) for row in p.W], dtype=torch.float64)
-        got = p.abs_row_sum.to(torch.float64)
-        assert p.abs_row_sum.dtype == dtype and (got >= exact).all(), (n_in, scale, dtype)
-        assert (got <= exact * (1 + 4 * n_in * torch.finfo(dtype).eps) + 1e-300).all()  # and close
