@@ -3,7 +3,7 @@
 
 `Interval(compile=True)` runs the same formulas (`_propagate`, one function for both paths)
 through `torch.compile`: the input widening, each layer's centre, radius, magnitude, error term,
-outward rounding and ReLU fused into a few loops around the matrix products, about 1.5-3.6x the
+outward rounding and ReLU fused into a few loops around the matrix products, 1.2-2.4x the
 eager speed on this project's benchmark networks (docs/reach.md, "Compiled interval"). Its
 floating-point argument is the eager one: see `compile_ok`."""
 
