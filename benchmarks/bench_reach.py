@@ -8,7 +8,8 @@ For a 15-32-32-5 network (STAR's forward model size) and a 5-(6x50)-5 network (A
 at batch 1 and 4096 (1024 for the ACAS size too), float32 and float64: boxes/s (median of
 repeated calls after a warm-up; with --cpu-time the best process CPU time instead, steadier on a
 shared machine) and the mean output width. "deeppoly/backsub" is DeepPoly
-without per-layer concretisation (CROWN's bound), the reference for width; "interval/compiled"
+without per-layer concretisation (CROWN's bound), the reference for width; "alpha-crown" is DeepPoly with the output bounds' slopes optimised
+per box (20 Adam steps); "interval/compiled"
 is `Interval(compile=True)` (the same bounds through torch.compile; its compilation happens in
 the warm-up call, outside the timing).
 Prints a table and writes JSON.
@@ -38,6 +39,7 @@ DOMAINS = [
     ("zonotope", {}),
     ("deeppoly", {}),
     ("deeppoly/backsub", {"concretize_every_layer": False}),
+    ("alpha-crown", {}),  # DeepPoly's output layer with slopes chosen by 20 Adam steps per box and bound
 ]
 
 

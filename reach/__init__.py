@@ -13,7 +13,7 @@ docs/reach.md). `reach` imports nothing from the other packages of this project.
 """
 
 from .box import Box
-from .domains import (DOMAINS, LP, DeepPoly, DeepPolyLP, Domain, DomainRegistry, Interval, LPSolveError, Result, Zonotope,
+from .domains import (DOMAINS, LP, AlphaCrown, DeepPoly, DeepPolyLP, Domain, DomainRegistry, Interval, LPSolveError, Result, Zonotope,
                       bounds, get_domain, register_domain)
 from .network import Affine, Network, NetworkFormatError
 from .bab import CheckResult, RatioResult, check, split_by_ratio
@@ -23,6 +23,6 @@ from .property import LinearProperty
 __all__ = [
     "Box", "Network", "Affine", "NetworkFormatError",
     "DOMAINS", "DomainRegistry", "Domain", "Result", "bounds", "get_domain", "register_domain",
-    "Interval", "Zonotope", "DeepPoly", "LP", "DeepPolyLP", "LPSolveError",
+    "Interval", "Zonotope", "DeepPoly", "AlphaCrown", "LP", "DeepPolyLP", "LPSolveError",
     "LinearProperty", "check", "CheckResult", "split_by_ratio", "RatioResult", "exact_bounds", "ExactBox",
 ]

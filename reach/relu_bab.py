@@ -12,7 +12,7 @@ when its clamped bounds cross (l > u: no input satisfies its constraints).
 
 Subdomains that bound leaves unproved get a second one (`_optimised`): alpha-CROWN lower slopes
 and beta-CROWN multipliers of the split constraints, chosen by a few Adam steps on a plain
-differentiable CROWN bound (`_crown_lower`, in float32 without rounding terms: it only chooses), then applied
+differentiable CROWN bound (`reach.crown.output_lower`, in float32 without rounding terms: it only chooses), then applied
 in one sound DeepPoly call on the output chain, which accepts any values (it clamps alpha to
 [0, 1], keeps multipliers of the allowed sign only and charges their rounding). The box vertices
 minimising the optimised linear bounds are tried as counterexamples. Without the multipliers a
@@ -58,6 +58,7 @@ import time
 import torch
 
 from .box import Box
+from .crown import CHOICE, back, output_lower
 from .domains.deeppoly import DeepPoly
 from .network import Affine, Network
 from .property import LinearProperty
@@ -120,61 +121,15 @@ def _bound(dom: DeepPoly, spec: Network, input_box: Box, phases: torch.Tensor, k
     return res, lo, hi, score
 
 
-def _back(params, m: int, Lam, const, x_lo, x_hi, bounds, alpha, beta=None, signs=None, minimisers=False):
-    """CROWN back-substitution of the rows `Lam` (B, R, n) over layer m's input, plus `const`
-    (B, R), through layers m-1 .. 0 over fixed pre-activation bounds: their lower bounds (B, R)
-    over the input box, differentiable in the lower slopes `alpha[k]` ((B, n_k), shared by the
-    rows, or (B, R, n_k), one per row) and the split multipliers `beta[k]` (B, R, n_k) >= 0 (the
-    term -beta s z, s = +1 active / -1 inactive). Exact arithmetic assumed (it runs in CHOICE): this only
-    *chooses* alpha and beta; the bounds used are DeepPoly's, recomputed soundly with them.
-    `minimisers=True` also returns where each row's final coefficients are positive, (B, R,
-    n_in): the box vertex at the lower end there and the upper end elsewhere minimises the row's
-    linear bound (an attack candidate)."""
-    for i in range(m - 1, -1, -1):
-        p = params[i]
-        if p.relu:
-            l, u = bounds[i]
-            unstable = (l < 0) & (u > 0)
-            one = (l >= 0).to(l.dtype)
-            su = torch.where(unstable, u / (u - l).clamp(min=torch.finfo(l.dtype).tiny), one)
-            tu = torch.where(unstable, -su * l, torch.zeros_like(l))
-            a = alpha[i] if alpha[i].dim() == 3 else alpha[i].unsqueeze(1)
-            sl = torch.where(unstable.unsqueeze(1), a, one.unsqueeze(1))
-            neg = Lam.clamp(max=0)
-            const = const + (neg * tu.unsqueeze(1)).sum(dim=-1)
-            Lam = Lam.clamp(min=0) * sl + neg * su.unsqueeze(1)
-            if beta is not None and beta[i] is not None:
-                Lam = Lam - beta[i] * signs[i].unsqueeze(1)
-        const = const + Lam @ p.b
-        Lam = Lam @ p.W
-    c, w = (x_lo + x_hi) / 2, (x_hi - x_lo) / 2
-    lower = const + (Lam @ c.unsqueeze(-1)).squeeze(-1) - (Lam.abs() @ w.unsqueeze(-1)).squeeze(-1)
-    if minimisers:
-        return lower, Lam > 0
-    return lower
-
-
-def _crown_lower(params, x_lo, x_hi, bounds, alpha, beta, signs, minimisers=False):
-    """Lower bounds (B, R) of the spec network's rows (`_back` from its last layer)."""
-    B = x_lo.shape[0]
-    return _back(params, len(params) - 1, params[-1].W.expand(B, -1, -1), params[-1].b.expand(B, -1), x_lo, x_hi,
-                 bounds, alpha, beta, signs, minimisers)
-
-
 # rounds of the ReLU search before the hidden layers' bounds are tightened (check_relu)
 HIDDEN_AFTER = 4
-
-# the dtype the optimisers choose slopes and multipliers in: their arithmetic decides nothing
-# (DeepPoly recomputes every bound used soundly in its own dtype), so float32's speed is free
-CHOICE = torch.float32
-
 
 def tighten_hidden(dom: DeepPoly, spec: Network, input_box: Box, layer_bounds, iters: int = 20, lr: float = 0.1,
                    deadline: float | None = None, chunk: int = 64, budget_bytes: int = 1 << 28):
     """Sound, tighter pre-activation bounds of the hidden layers over the whole input box
     (alpha-CROWN's intermediate bounds): layer by layer from the second ReLU layer on, each
     unstable neuron's lower and upper bound gets its own lower slopes for the ReLUs before it,
-    chosen by `iters` Adam steps on `_back` (each row's own bound), then recomputed soundly by
+    chosen by `iters` Adam steps on `reach.crown.back` (each row's own bound), then recomputed soundly by
     DeepPoly on the network cut after that layer (one box per row, the row's slopes as `alpha`,
     the earlier layers' bounds `given`, `output_only`), and intersected with what was known.
     Every later layer's bounds then start from the tighter ones. `layer_bounds`: a DeepPoly
@@ -214,7 +169,7 @@ def tighten_hidden(dom: DeepPoly, spec: Network, input_box: Box, layer_bounds, i
                 if deadline is not None and time.perf_counter() > deadline:
                     break
                 with torch.enable_grad():
-                    loss = -_back(params, m, W[q0:q1].unsqueeze(0), b[q0:q1].unsqueeze(0), x_lo, x_hi, chosen_over,
+                    loss = -back(params, m, W[q0:q1].unsqueeze(0), b[q0:q1].unsqueeze(0), x_lo, x_hi, chosen_over,
                                   alpha).sum()
                     opt.zero_grad()
                     loss.backward()
@@ -253,7 +208,7 @@ def _merge(given, known):
 def _optimised(dom: DeepPoly, spec: Network, input_box: Box, phases, res, prop, iters: int, lr: float = 0.1,
                init=None):
     """Output lower bounds (B, R) from DeepPoly with alpha-CROWN lower slopes and beta-CROWN
-    multipliers of the split constraints, chosen by `iters` Adam steps on `_crown_lower` (the
+    multipliers of the split constraints, chosen by `iters` Adam steps on `reach.crown.output_lower` (the
     property's rows not yet proved weigh in), then applied in one sound DeepPoly call
     (`output_only`, the hidden layers' bounds of `res` given). Sound whatever the optimiser
     finds: DeepPoly keeps only multipliers of allowed sign and clamps alpha to [0, 1].
@@ -290,7 +245,7 @@ def _optimised(dom: DeepPoly, spec: Network, input_box: Box, phases, res, prop, 
     d = prop.d.to(CHOICE)
     for _ in range(iters):
         with torch.enable_grad():
-            lower = _crown_lower(params, x_lo, x_hi, bounds, alpha, beta, signs)
+            lower = output_lower(params, x_lo, x_hi, bounds, alpha, beta, signs)
             short = (lower - d).clamp(max=0)
             if not bool((short < 0).any()):  # every row above d (by the unsound estimate): stop here
                 break
@@ -304,7 +259,7 @@ def _optimised(dom: DeepPoly, spec: Network, input_box: Box, phases, res, prop, 
                     a.clamp_(0, 1)
                     b.clamp_(min=0)
     with torch.no_grad():
-        _, positive = _crown_lower(params, x_lo, x_hi, bounds, alpha, beta, signs, minimisers=True)
+        _, positive = output_lower(params, x_lo, x_hi, bounds, alpha, beta, signs, minimisers=True)
         candidates = torch.where(positive, input_box.lower.unsqueeze(0).unsqueeze(0),
                                  input_box.upper.unsqueeze(0).unsqueeze(0))  # vertices of the box as given
         lagrange = [None if b is None else (b * s.unsqueeze(1)).double() for b, s in zip(beta, signs)]

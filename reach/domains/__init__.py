@@ -1,6 +1,7 @@
 """Abstract domains for ReLU networks, each one file, all registered by name in `DOMAINS`, with
 the plug-ins installed packages declare under the entry-point group `reach.domains`."""
 
+from .alpha import AlphaCrown
 from .base import DOMAINS, ENTRY_POINT_GROUP, Domain, DomainRegistry, Result, bounds, get_domain, register_domain
 from .deeppoly import DeepPoly, LinearBounds
 from .interval import Interval
@@ -12,8 +13,9 @@ register_domain("zonotope", Zonotope)
 register_domain("deeppoly", DeepPoly)
 register_domain("lp", LP)
 register_domain("deeppoly+lp", DeepPolyLP)
+register_domain("alpha-crown", AlphaCrown)
 
 __all__ = [
     "DOMAINS", "DomainRegistry", "ENTRY_POINT_GROUP", "Domain", "Result", "bounds", "get_domain", "register_domain",
-    "Interval", "Zonotope", "ZonotopeState", "DeepPoly", "LinearBounds", "LP", "DeepPolyLP", "LPSolveError",
+    "Interval", "Zonotope", "ZonotopeState", "DeepPoly", "LinearBounds", "LP", "DeepPolyLP", "LPSolveError", "AlphaCrown",
 ]

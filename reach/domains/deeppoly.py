@@ -39,6 +39,7 @@ from typing import NamedTuple
 import torch
 
 from ..box import Box
+from ..crown import clamp_slopes
 from ..network import LayerParams, Network
 from ..rounding import gamma
 from .base import Domain, LayerBounds, Result, interval_relu
@@ -571,7 +572,8 @@ class DeepPoly(Domain):
                 if alpha is not None and alpha[k] is not None:
                     unstable_k = (z_lo < 0) & (z_hi > 0)
                     relax = relax._replace(
-                        lower_slope=torch.where(unstable_k, alpha[k].to(device=z_lo.device, dtype=self.dtype).clamp(0, 1), relax.lower_slope))
+                        lower_slope=torch.where(unstable_k, clamp_slopes(alpha[k].to(device=z_lo.device, dtype=self.dtype)),
+                                                relax.lower_slope))
             output_box = self._box_vectors(x_lo, x_hi)
             # what substituting through this layer needs, for every later layer's chain
             v = self._subst_error(p, mag, eps, z_lo, z_hi)
