@@ -41,7 +41,7 @@ def _setup():
     return p
 
 
-@pytest.mark.parametrize("domain", ["interval", "zonotope", "deeppoly", "lp"])
+@pytest.mark.parametrize("domain", ["interval", "zonotope", "deeppoly", "alpha-crown", "lp"])
 def test_refinement_finds_the_known_split(domain):
     p = _setup()
     cmd = Commander(len(p), CommanderConfig(goal_conditioned=False))
