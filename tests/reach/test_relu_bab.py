@@ -56,14 +56,14 @@ def _pre_activations(net, x):
     return torch.cat(zs, dim=-1), x
 
 
-@settings(max_examples=examples(60))
-@given(network_and_box(min_depth=2, max_depth=4, max_width=12, max_input_dim=6), st.integers(0, 2**31 - 1),
-       st.sampled_from([torch.float64, torch.float32]))
-def test_subdomain_bounds_contain_every_point_that_satisfies_the_splits(case, seed, dtype):
+def _outside_the_subdomain(case, seed, dtype, given_fn=split_given):
+    """None if the subdomain bounds of one random subdomain (DeepPoly with the split constraints
+    `given_fn` makes, then with wild slopes and multipliers) contain every sampled point that
+    satisfies its splits, in float32 and float64 evaluation; else what went wrong."""
     net, box = case
     H = sum(hidden_widths(net))
     if H == 0:
-        return
+        return None
     gen = torch.Generator().manual_seed(seed)
     x = box.sample(512, gen).reshape(-1, box.dim)  # (M, n)
     z64, _ = _pre_activations(net, x)
@@ -73,7 +73,7 @@ def test_subdomain_bounds_contain_every_point_that_satisfies_the_splits(case, se
     flip = torch.rand(H, generator=gen) < 0.1
     phases = torch.where(fixed, torch.where(flip, -phase, phase), 0).to(torch.int8).unsqueeze(0)
     one = Box(box.lower.unsqueeze(0), box.upper.unsqueeze(0))
-    res = DeepPoly(dtype=dtype).run(net, one, given=split_given(net, phases, dtype))
+    res = DeepPoly(dtype=dtype).run(net, one, given=given_fn(net, phases, dtype))
     lower, upper = res.output.lower[0].double(), res.output.upper[0].double()
     if not bool(res.extra["infeasible"][0]):
         # any lower slopes and multipliers (the optimiser's choice) are sound: draw wild ones, of
@@ -93,12 +93,37 @@ def test_subdomain_bounds_contain_every_point_that_satisfies_the_splits(case, se
         ok = ((z >= 0) | (phases[0] != 1)) & ((z <= 0) | (phases[0] != -1))
         inside = ok.all(dim=1)
         if bool(res.extra["infeasible"][0]):
-            assert not inside.any(), f"declared infeasible, but {int(inside.sum())} points satisfy the splits ({ev})"
+            if inside.any():
+                return f"declared infeasible, but {int(inside.sum())} points satisfy the splits ({ev})"
             continue
         y = y[inside]
-        assert bool(((y >= lower) & (y <= upper)).all()), (
-            f"{ev} output outside the subdomain's bounds: {y[~((y >= lower) & (y <= upper)).all(dim=1)][:3]} "
-            f"not in [{lower}, {upper}]")
+        if not bool(((y >= lower) & (y <= upper)).all()):
+            return (f"{ev} output outside the subdomain's bounds: {y[~((y >= lower) & (y <= upper)).all(dim=1)][:3]} "
+                    f"not in [{lower}, {upper}]")
+    return None
+
+
+@settings(max_examples=examples(60))
+@given(network_and_box(min_depth=2, max_depth=4, max_width=12, max_input_dim=6), st.integers(0, 2**31 - 1),
+       st.sampled_from([torch.float64, torch.float32]))
+def test_subdomain_bounds_contain_every_point_that_satisfies_the_splits(case, seed, dtype):
+    problem = _outside_the_subdomain(case, seed, dtype)
+    assert problem is None, problem
+
+
+def test_a_planted_wrong_split_is_caught():
+    """Split constraints with their signs swapped (an active neuron clamped as inactive and the
+    reverse) give bounds that miss points of the subdomain, or call it infeasible while points
+    satisfy it: the check above sees that bug."""
+    swapped = lambda net, phases, dtype: split_given(net, -phases, dtype)  # noqa: E731
+    caught = 0
+    for seed in range(20):
+        net = random_network([3, 8, 8, 1], seed=seed)
+        c = torch.randn(3, dtype=torch.float64, generator=torch.Generator().manual_seed(seed))
+        case = (net, Box(c - 0.8, c + 0.8))
+        assert _outside_the_subdomain(case, seed, torch.float64) is None
+        caught += _outside_the_subdomain(case, seed, torch.float64, swapped) is not None
+    assert caught >= 5, caught  # 11 of 20 (deterministic): the others' swapped bounds still cover the points drawn
 
 
 @settings(max_examples=examples(40))
