@@ -3,13 +3,16 @@ each of its bound improvements switched off: subdomains created, seconds, verdic
 of the search tree closed (`stats["closed"]`), per instance and variant.
 
     python3 benchmarks/bench_relu_bab.py [--timeout 100] [--threads 1] [--out JSON]
+                                         [--variants shipped,no inherit] [--instances 256x4/prop_8_0.03]
 
 Each instance's first input box and its property, from $VNNCOMP2022_DIR/mnist_fc (default
 ../shared/data/vnncomp2022/mnist_fc), as `verify vnnlib` reads them; the search alone, without
 verify's time split between a proving and a falsifying run. Variants (keyword arguments of
 `reach.check`): "shipped" (the defaults), "no hidden" (optimise_hidden=0), "cold"
-(warm_start=False) and "plain" (optimise=20, optimise_hidden=0, warm_start=False: the search as
-it was before c975c1d, except that its choices now run in float32).
+(warm_start=False), "no inherit" (inherit_bounds=False: children do not start from their
+parent's hidden-layer bounds) and "plain" (optimise=20, optimise_hidden=0, warm_start=False,
+inherit_bounds=False: the search as it was before c975c1d, except that its choices now run in
+float32).
 Prints a table and writes JSON (default benchmarks/results/relu_bab.json) with the commit.
 """
 
@@ -35,7 +38,8 @@ from reach.vnnlib import read_vnnlib  # noqa: E402
 
 INSTANCES = [("256x4", "prop_8_0.03"), ("256x4", "prop_11_0.05"), ("256x4", "prop_6_0.05"), ("256x4", "prop_0_0.05")]
 VARIANTS = {"shipped": {}, "no hidden": {"optimise_hidden": 0}, "cold": {"warm_start": False},
-            "plain": {"optimise": 20, "optimise_hidden": 0, "warm_start": False}}
+            "no inherit": {"inherit_bounds": False},
+            "plain": {"optimise": 20, "optimise_hidden": 0, "warm_start": False, "inherit_bounds": False}}
 
 
 def main(argv=None) -> int:
@@ -43,7 +47,17 @@ def main(argv=None) -> int:
     ap.add_argument("--timeout", type=float, default=100.0, help="seconds per search (default 100)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     ap.add_argument("--out", help="JSON (default benchmarks/results/relu_bab.json)")
+    ap.add_argument("--variants", help=f"comma-separated subset of: {', '.join(VARIANTS)} (default: all)")
+    ap.add_argument("--instances", help="comma-separated MODEL/PROPERTY subset of: "
+                                        f"{', '.join(m + '/' + p for m, p in INSTANCES)} (default: all)")
     args = ap.parse_args(argv)
+    variants = list(VARIANTS) if args.variants is None else [v.strip() for v in args.variants.split(",")]
+    names = [m + "/" + p for m, p in INSTANCES]
+    instances = names if args.instances is None else [i.strip() for i in args.instances.split(",")]
+    bad = [v for v in variants if v not in VARIANTS] + [i for i in instances if i not in names]
+    if bad:
+        print(f"unknown variant or instance: {', '.join(bad)}", file=sys.stderr)
+        return 2
     if args.timeout <= 0 or args.threads < 1:
         print(f"--timeout must be > 0 and --threads >= 1, got {args.timeout} and {args.threads}", file=sys.stderr)
         return 2
@@ -54,11 +68,12 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     code_version, load0, rows = commit(), os.getloadavg(), []
     print(f"{'instance':<22} {'variant':<10} {'verdict':<9} {'subdomains':>10} {'seconds':>8} {'closed':>7}")
-    for model, prop in INSTANCES:
+    for model, prop in (i.split("/") for i in instances):
         net = load_onnx(data / "onnx" / f"mnist-net_{model}.onnx.gz")
         box, polys = read_vnnlib(data / "vnnlib" / f"{prop}.vnnlib.gz").cases[0]
         target = reach.LinearProperty(polys)
-        for name, kw in VARIANTS.items():
+        for name in variants:
+            kw = VARIANTS[name]
             t = time.perf_counter()
             r = reach.check(net, box, target, "deeppoly", split="relu", timeout=args.timeout, max_leaves=10**7, **kw)
             row = {"model": model, "property": prop, "variant": name, "options": kw, "verdict": r.verdict,

@@ -293,32 +293,50 @@ def _subresult(res, mask):
     return _Sub([(l[mask], u[mask]) for l, u in res.layer_bounds])
 
 
-def default_max_frontier(network: Network, budget_bytes: int = 1 << 28, rows: int = 0) -> int:
-    """Open subdomains kept at most: `budget_bytes` of int8 phase vectors, and with `rows` > 0
-    (the property's rows) of the warm starts they carry: float32 slopes (H) and multipliers
-    (rows x H)."""
+def default_max_frontier(network: Network, budget_bytes: int = 1 << 28, rows: int = 0, inherit: bool = False) -> int:
+    """Open subdomains kept at most: `budget_bytes` of int8 phase vectors, with `rows` > 0
+    (the property's rows) of the warm starts they carry (float32 slopes (H) and multipliers
+    (rows x H)), and with `inherit` of their parents' float64 bounds (2 H)."""
     H = max(1, sum(hidden_widths(network)))
-    per = H + (4 * H * (1 + rows) if rows else 0)
+    per = H + (4 * H * (1 + rows) if rows else 0) + (16 * H if inherit else 0)
     return max(2, budget_bytes // per)
+
+
+def _within(known, inherited, spec: Network):
+    """`known` (per layer, batch of one, or None) intersected with the subdomains' inherited
+    flat bounds `inherited` ((B, H) lower, (B, H) upper, or None): per layer (B, n_k) or None."""
+    if inherited is None:
+        return known
+    own = list(zip(per_layer(inherited[0], spec), per_layer(inherited[1], spec)))
+    if known is None:
+        return [None if o[0] is None else o for o in own]
+    return [None if o[0] is None else (o[0] if k is None else torch.maximum(o[0], k[0]),
+                                       o[1] if k is None else torch.minimum(o[1], k[1]))
+            for o, k in zip(own, known)]
 
 
 def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier, *, max_leaves: int,
                max_frontier: int | None, timeout: float | None, batch_size: int | None, t0: float,
                optimise: int = 40, optimise_hidden: int = 20, hidden_after: int = HIDDEN_AFTER, warm_start: bool = True,
-               **domain_options):
+               inherit_bounds: bool = True, **domain_options):
     """The ReLU-splitting search; `check` has validated the arguments. Returns (verdict,
     counterexample, output, stats). `optimise`: Adam steps of the output bound's slopes and
     multipliers per unproved subdomain; `optimise_hidden`: of the hidden layers' bounds
     (tighten_hidden), once, over the whole box, if `hidden_after` rounds of bounds and attacks
     neither prove nor refute it (0: off);
     `warm_start`: each child's optimisation starts from its parent's final slopes and
-    multipliers (the new split's multipliers at 0) instead of from DeepPoly's choice."""
+    multipliers (the new split's multipliers at 0) instead of from DeepPoly's choice;
+    `inherit_bounds`: each child's hidden-layer bounds are intersected with its parent's (sound:
+    the child's inputs are a subset of the parent's), kept beside the frontier in float64."""
     spec = network.with_spec(prop.C)
     dom = DeepPoly(sound=True, dtype=domain_options.pop("dtype", torch.float64), **domain_options)
     H = sum(hidden_widths(network))
     warm_start = warm_start and optimise > 0
     R = prop.C.shape[0]
-    cap = default_max_frontier(network, rows=R if warm_start else 0) if max_frontier is None else max_frontier
+    if max_frontier is None:
+        cap = default_max_frontier(network, rows=R if warm_start else 0, inherit=inherit_bounds)
+    else:
+        cap = max_frontier
     B_max = relu_batch_size(spec) if batch_size is None else batch_size
     frontier = torch.zeros(1, H, dtype=torch.int8)  # (N, H): the root, no split
     stats = {"rounds": 0, "domain_calls": 0, "domain_boxes": 0, "attack_points": 0, "splits": 0,
@@ -327,6 +345,7 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
     lo_box, hi_box = input_box.lower.unsqueeze(0), input_box.upper.unsqueeze(0)
     known = None  # bounds every subdomain lies within (tighten_hidden's)
     warm = None  # with warm_start, after the root: (alpha (N, H), beta (N, R, H)) beside the frontier
+    inherited = None  # with inherit_bounds, after the root: the parents' (lower (N, H), upper (N, H))
     while frontier.shape[0]:
         if timeout is not None and time.perf_counter() - t0 > timeout:
             stats["stopped"] = "timeout"
@@ -336,7 +355,11 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
         init = None
         if warm is not None:
             init, warm = (warm[0][-B_max:], warm[1][-B_max:]), (warm[0][:-B_max], warm[1][:-B_max])
-        res, lo, hi, score = _bound(dom, spec, input_box, phases, known)
+        own = None
+        if inherited is not None:
+            own = (inherited[0][-B_max:], inherited[1][-B_max:])
+            inherited = (inherited[0][:-B_max], inherited[1][:-B_max])
+        res, lo, hi, score = _bound(dom, spec, input_box, phases, _within(known, own, spec))
         stats["domain_calls"] += 1
         stats["domain_boxes"] += phases.shape[0]
         infeasible = res.extra["infeasible"]
@@ -404,6 +427,10 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
             if warm is None:
                 warm = (torch.zeros(0, H), torch.zeros(0, R, H))
             warm = (torch.cat([warm[0], ends[0], ends[0]]), torch.cat([warm[1], ends[1], ends[1]]))
+        if inherit_bounds:  # this subdomain's bounds (its constraints and what it inherited) hold in both children
+            if inherited is None:
+                inherited = (lo[:0], hi[:0])
+            inherited = (torch.cat([inherited[0], lo, lo]), torch.cat([inherited[1], hi, hi]))
         created += n
         stats["splits"] += n
         stats["max_open"] = max(stats["max_open"], frontier.shape[0])
