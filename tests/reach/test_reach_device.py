@@ -22,7 +22,7 @@ from reach.testing import candidate_points, check_sound, network_and_box, random
 from tests.profiles import examples
 
 DOMAINS = [("interval", {}), ("zonotope", {}), ("zonotope", {"intersect_interval": True}), ("deeppoly", {}),
-           ("deeppoly", {"concretize_every_layer": False})]
+           ("deeppoly", {"concretize_every_layer": False}), ("alpha-crown", {"iters": 5})]
 DEVICE = torch.device(os.environ.get("REACH_TEST_DEVICE", "cuda"))
 needs_cuda = pytest.mark.skipif(DEVICE.type == "cuda" and not torch.cuda.is_available(),
                                 reason="no CUDA device: the GPU checks run only where one is present")
