@@ -258,7 +258,7 @@ class _Falsifier:
 def check(network: Network, input_box: Box, target: Box | LinearProperty, domain: str = "deeppoly", *,
           split: str = "smear", max_leaves: int = 4096, timeout: float | None = None, batch_size: int | None = None,
           split_dims: Sequence[int] | None = None, attack_samples: int = 64, seed: int = 0,
-          max_frontier: int | None = None, **domain_options) -> CheckResult:
+          max_frontier: int | None = None, combine_rows: bool = True, **domain_options) -> CheckResult:
     """Decide whether every output of `network` on `input_box` lies in `target` (a Box: the
     outputs must stay inside it; or a LinearProperty: no output may enter its unsafe set).
 
@@ -273,7 +273,10 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
     verdict, and `stats` counts the subdomains), or "auto" (input splitting for up to
     AUTO_INPUT_DIMS splittable inputs or a domain other than deeppoly, else ReLU splitting).
     `batch_size`: leaves per domain call (default: up to 1024, fewer where DeepPoly's (B, 2R, n)
-    buffers would pass 256 MB, e.g. 9 on 784-256-256-10)."""
+    buffers would pass 256 MB, e.g. 9 on 784-256-256-10). `combine_rows` (input splitting, a
+    domain with linear bounds: `deeppoly`, `alpha-crown`): a leaf none of whose single rows
+    excludes a polytope of several rows may still be proved by a convex combination of the
+    rows' linear bounds (LinearProperty.excluded_by_combination)."""
     t0 = time.perf_counter()
     if not isinstance(network, Network):
         raise TypeError(f"check: network must be a reach.Network, got {type(network).__name__}")
@@ -340,6 +343,15 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
         stats["domain_calls"] += 1
         stats["domain_boxes"] += lo.shape[0]
         proved = prop.proved_by(res.output.lower)
+        lin = res.extra.get("linear") if combine_rows and not prop._single_rows else None
+        if lin is not None and not bool(proved.all()):
+            idx = torch.nonzero(~proved).squeeze(1)
+            ex = prop.excluded(res.output.lower[idx]) | prop.excluded_by_combination(
+                lin.lower_A[idx], lin.lower_b[idx], res.input.lower[idx], res.input.upper[idx])
+            more = ex.all(dim=1)
+            stats["proved_by_combination"] = stats.get("proved_by_combination", 0) + int(more.sum())
+            proved = proved.clone()
+            proved[idx] = more
         done_lo.append(lo[proved])
         done_hi.append(hi[proved])
         done_v += ["holds"] * int(proved.sum())

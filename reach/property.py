@@ -3,9 +3,12 @@ region). `reach.check` proves that no output of an input box reaches the unsafe 
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from .box import Box
+from .rounding import gamma
 
 __all__ = ["LinearProperty"]
 
@@ -116,12 +119,70 @@ class LinearProperty:
     def proved_by(self, lower: torch.Tensor) -> torch.Tensor:
         """bool (...,): whether sound lower bounds of the rows C y (..., K) exclude every polytope
         (some row of each polytope is bounded above its b)."""
+        return self.excluded(lower).all(dim=-1)
+
+    def excluded(self, lower: torch.Tensor) -> torch.Tensor:
+        """bool (..., J): per polytope, whether the sound lower bounds of the rows C y (..., K)
+        put one of its rows above its b."""
         r = lower - self.d.to(lower.dtype)
         sep = (r >= 0) if self.strict else (r > 0)  # the row's constraint cannot hold
         J = len(self.A)
         per = torch.zeros((*r.shape[:-1], J), dtype=torch.float64)
         per = per.scatter_reduce(-1, self.groups.expand(r.shape), sep.to(torch.float64), reduce="amax")
-        return (per > 0).all(dim=-1)
+        return per > 0
+
+    def excluded_by_combination(self, lower_A: torch.Tensor, lower_b: torch.Tensor, lo: torch.Tensor,
+                                hi: torch.Tensor, steps: int = 40) -> torch.Tensor:
+        """bool (B, J): per polytope of two or more rows, whether a convex combination of its
+        rows' *linear* lower bounds proves it empty on the box [lo, hi] (B, n), where
+        `lower_A x + lower_b <= C y(x)` holds (rows (B, K, n) and (B, K), e.g. DeepPoly's
+        `extra["linear"]` over its `Result.input`). If sum_r lam_r (C_r y - d_r) > 0 for every
+        reachable y, with lam >= 0, then some row has C_r y > d_r there: y is outside the polytope
+        {C_r y <= d_r for its rows r}. The bound of one row, concretised alone, can miss this when
+        different rows separate different parts of the box (ACAS Xu's "y_0 is maximal"
+        polytopes). lam is chosen on the simplex by `steps` exponentiated-gradient steps on
+        min over the box of the combined linear bound (concave in lam), keeping the best, then
+        the best is evaluated in float64 with its rounding charged (4 gamma_{n+2k+4} times the
+        sum of the magnitudes of every term), so only the chosen lam is heuristic. Polytopes of
+        one row give False (their linear bound is never better than the concretised one)."""
+        B, K, n = lower_A.shape
+        out = torch.zeros(B, len(self.A), dtype=torch.bool, device=lower_A.device)
+        A64, b64 = lower_A.to(torch.float64), lower_b.to(torch.float64)
+        lo, hi = lo.to(torch.float64), hi.to(torch.float64)
+        d = self.d.to(device=lower_A.device)
+        mag = torch.maximum(lo.abs(), hi.abs())
+        start = 0
+        for j, Aj in enumerate(self.A):
+            k = Aj.shape[0]
+            rows = slice(start, start + k)
+            start += k
+            if k < 2 or B == 0:
+                continue
+            A, c = A64[:, rows], b64[:, rows] - d[rows]  # (B, k, n), (B, k)
+
+            def value(lam):
+                g = torch.einsum("bk,bkn->bn", lam, A)
+                return (lam * c).sum(-1) + torch.minimum(g * lo, g * hi).sum(-1), g
+
+            lam = torch.full((B, k), 1.0 / k, dtype=torch.float64, device=A.device)
+            best_v, _ = value(lam)
+            best = lam
+            for t in range(steps):
+                v, g = value(lam)
+                better = v > best_v
+                best_v = torch.where(better, v, best_v)
+                best = torch.where(better.unsqueeze(1), lam, best)
+                grad = c + torch.einsum("bkn,bn->bk", A, torch.where(g > 0, lo, hi))
+                scale = grad.abs().amax(dim=1, keepdim=True).clamp(min=1e-300)
+                lam = lam * torch.exp(grad / scale * (2.0 / math.sqrt(t + 1)))
+                lam = lam / lam.sum(dim=1, keepdim=True)
+            v, g = value(lam)
+            best = torch.where((v > best_v).unsqueeze(1), lam, best)
+            v, g = value(best)
+            size = (best * c.abs()).sum(-1) + (torch.einsum("bk,bkn->bn", best, A.abs()) * mag).sum(-1)
+            charge = 4 * gamma(n + 2 * k + 4, torch.float64) * size + 4 * torch.finfo(torch.float64).tiny
+            out[:, j] = (v - charge) > 0
+        return out
 
     def __repr__(self) -> str:
         return f"LinearProperty({len(self.A)} polytopes, {self.C.shape[0]} rows, n_out={self.n_out}{', strict' if self.strict else ''})"
