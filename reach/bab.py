@@ -178,6 +178,7 @@ class _Falsifier:
         self.C32 = prop.C.float()
         self.samples, self.gen, self.steps, self.starts = samples, gen, steps, starts
         self.points = 0
+        self.targeted_done = False
 
     def _margin(self, x):  # (..., n_in) -> (...,): <= 0 inside some unsafe polytope
         return self.prop.margins(self.net(x) @ self.C32.t()).min(dim=-1).values
@@ -240,6 +241,39 @@ class _Falsifier:
             found = self._confirm_hits(x, m, lo, hi)
             if found is not None:
                 return found
+        return None
+
+    def targeted(self, steps: int = 100, restarts: int = 8):
+        """A stronger search, once per `check`, over the whole input box: for each polytope of
+        the unsafe set, `restarts` points (the centre and uniform samples) descend that polytope's
+        own margin by projected signed-gradient steps, all polytopes at once. The round's search
+        descends the smallest margin only, which follows whichever polytope is nearest at its
+        start; a targeted descent per polytope finds counterexamples it misses (mnist_fc 256x4 /
+        prop 8 at 0.05: found here in 0.07 s, not found by 300 s of the search). Returns a
+        confirmed (counterexample, output) or None."""
+        if self.targeted_done or steps <= 0 or restarts <= 0:
+            return None
+        self.targeted_done = True
+        lo, hi = self.box.lower.float(), self.box.upper.float()
+        J, n = len(self.prop.A), lo.shape[0]
+        w = hi - lo
+        with torch.no_grad():
+            x = lo + torch.rand(J, restarts, n, generator=self.gen, dtype=torch.float64).float() * w
+            x[:, 0] = (lo + hi) / 2
+        own = torch.arange(J)
+        box_lo, box_hi = lo.expand(J, n), hi.expand(J, n)
+        for step in range(steps + 1):
+            x = x.detach().requires_grad_(True)
+            per = self.prop.margins(self.net(x) @ self.C32.t())  # (J, restarts, J)
+            self.points += J * restarts
+            found = self._confirm_hits(x.detach(), per.detach().min(dim=-1).values, box_lo, box_hi)
+            if found is not None:
+                return found[0], found[1]
+            if step == steps:
+                break
+            (g,) = torch.autograd.grad(per[own, :, own].sum(), x)
+            alpha = 0.25 * (1 - step / steps) + 0.02
+            x = torch.minimum(torch.maximum(x.detach() - alpha * w * torch.sign(g), lo), hi)
         return None
 
     def _confirm_hits(self, x, m, lo, hi):
@@ -359,6 +393,9 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
         lo_t, hi_t = lo[todo], hi[todo]
         if lo_t.shape[0]:
             found = falsifier.search(lo_t, hi_t)
+            if found is None and stats["rounds"] == 1 and lo_t.shape[0] == 1:  # the input box itself
+                hit = falsifier.targeted()
+                found = None if hit is None else (hit[0], hit[1], 0)
             stats["attack_points"] = falsifier.points
             if found is not None:
                 cex, cex_out, leaf = found

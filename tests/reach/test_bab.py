@@ -303,3 +303,26 @@ def test_a_batch_of_one_box_is_checked_as_that_box(split):
     two = reach.Box.stack([box, box])
     with pytest.raises(ValueError, match=r"check: input_box must be one box.*\(2, 3\)"):
         reach.check(net, two, reach.Box(lo, hi))
+
+
+def test_the_targeted_attack_confirms_what_it_returns_and_runs_once():
+    from reach.bab import _Falsifier
+    from reach.testing import random_network
+
+    net = random_network([4, 16, 16, 3], seed=0)
+    box = reach.Box(torch.full((4,), -1.0, dtype=torch.float64), torch.full((4,), 1.0, dtype=torch.float64))
+    ex = reach.exact_bounds(net, box)
+    # two polytopes: y_1 near its exact maximum (a small region), and y_2 above its maximum (empty)
+    q1 = float(ex.upper[1]) - 0.02 * float(ex.upper[1] - ex.lower[1])
+    A1 = torch.tensor([[0.0, -1.0, 0.0]], dtype=torch.float64)
+    A2 = torch.tensor([[0.0, 0.0, -1.0]], dtype=torch.float64)
+    prop = LinearProperty([(A1, torch.tensor([-q1], dtype=torch.float64)),
+                           (A2, torch.tensor([-float(ex.upper[2]) - 1.0], dtype=torch.float64))])
+    fal = _Falsifier(net, prop, box, 64, torch.Generator().manual_seed(0))
+    hit = fal.targeted()
+    assert hit is not None
+    x, out = hit
+    assert bool(box.contains(x)) and bool(prop.violated_by(net(x))) and bool(prop.violated_by(net(x.float()).double()))
+    assert fal.targeted() is None  # once per search
+    safe = LinearProperty([(A2, torch.tensor([-float(ex.upper[2]) - 1.0], dtype=torch.float64))])
+    assert _Falsifier(net, safe, box, 64, torch.Generator().manual_seed(0)).targeted() is None
