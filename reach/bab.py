@@ -243,37 +243,51 @@ class _Falsifier:
                 return found
         return None
 
-    def targeted(self, steps: int = 100, restarts: int = 8):
-        """A stronger search, once per `check`, over the whole input box: for each polytope of
-        the unsafe set, `restarts` points (the centre and uniform samples) descend that polytope's
-        own margin by projected signed-gradient steps, all polytopes at once. The round's search
-        descends the smallest margin only, which follows whichever polytope is nearest at its
-        start; a targeted descent per polytope finds counterexamples it misses (mnist_fc 256x4 /
-        prop 8 at 0.05: found here in 0.07 s, not found by 300 s of the search). Returns a
-        confirmed (counterexample, output) or None."""
-        if self.targeted_done or steps <= 0 or restarts <= 0:
+    def targeted(self, steps: int = 100, restarts: int = 8, sample_flops: int = 1 << 26):
+        """A stronger search, once per `check`, over the whole input box. First a wide sample:
+        as many uniform points as `sample_flops` multiply-adds of the network allow (5,162 on
+        ACAS Xu's networks, 126 on mnist_fc 256x6; 64 to 65,536). Then, for each
+        polytope of the unsafe set, its `restarts` best points (the centre among the candidates)
+        descend that polytope's own margin by projected signed-gradient steps, all polytopes at
+        once. The round's search samples 64 points and descends the smallest margin only, which
+        follows whichever polytope is nearest at its start; this finds counterexamples it misses
+        (mnist_fc 256x4 / prop 8 at 0.05: found in its first steps, where 300 s of the search found
+        none). Not enough for ACAS Xu 1_9 / prop 7, whose counterexample region none of 65,536
+        samples nor 512 descents x 300 steps per polytope hit (the search finds it on small
+        leaves after about 60,000). Returns a confirmed (counterexample, output) or None."""
+        if self.targeted_done or steps < 0 or restarts <= 0:
             return None
         self.targeted_done = True
         lo, hi = self.box.lower.float(), self.box.upper.float()
         J, n = len(self.prop.A), lo.shape[0]
         w = hi - lo
+        per_point = sum(layer.W.numel() for layer in self.net.layers)
+        M = max(64, min(65536, sample_flops // max(1, per_point)))
         with torch.no_grad():
-            x = lo + torch.rand(J, restarts, n, generator=self.gen, dtype=torch.float64).float() * w
+            x = lo + torch.rand(1, M, n, generator=self.gen, dtype=torch.float64).float() * w
             x[:, 0] = (lo + hi) / 2
+            per = self.prop.margins(self.net(x) @ self.C32.t())  # (1, M, J)
+        self.points += M
+        found = self._confirm_hits(x, per.min(dim=-1).values, lo.unsqueeze(0), hi.unsqueeze(0))
+        if found is not None:
+            return found[0], found[1]
+        k = min(restarts, M)
+        starts = per[0].topk(k, dim=0, largest=False).indices.t()  # (J, k): each polytope's best points
+        x = x[0][starts]  # (J, k, n)
         own = torch.arange(J)
         box_lo, box_hi = lo.expand(J, n), hi.expand(J, n)
-        for step in range(steps + 1):
+        for step in range(steps):
             x = x.detach().requires_grad_(True)
-            per = self.prop.margins(self.net(x) @ self.C32.t())  # (J, restarts, J)
-            self.points += J * restarts
-            found = self._confirm_hits(x.detach(), per.detach().min(dim=-1).values, box_lo, box_hi)
-            if found is not None:
-                return found[0], found[1]
-            if step == steps:
-                break
+            per = self.prop.margins(self.net(x) @ self.C32.t())  # (J, k, J)
             (g,) = torch.autograd.grad(per[own, :, own].sum(), x)
             alpha = 0.25 * (1 - step / steps) + 0.02
             x = torch.minimum(torch.maximum(x.detach() - alpha * w * torch.sign(g), lo), hi)
+            with torch.no_grad():
+                m = self.prop.margins(self.net(x) @ self.C32.t()).min(dim=-1).values
+            self.points += J * k
+            found = self._confirm_hits(x, m, box_lo, box_hi)
+            if found is not None:
+                return found[0], found[1]
         return None
 
     def _confirm_hits(self, x, m, lo, hi):
