@@ -11,9 +11,11 @@ for any of them (it clamps alpha to [0, 1] and filters the multipliers' signs).
 
 from __future__ import annotations
 
+import time
+
 import torch
 
-__all__ = ["CHOICE", "back", "clamp_slopes", "output_lower"]
+__all__ = ["CHOICE", "ascend_slopes", "back", "clamp_slopes", "output_lower"]
 
 # the dtype the optimisers choose slopes and multipliers in: their arithmetic decides nothing
 # (DeepPoly recomputes every bound used soundly in its own dtype), so float32's speed is free
@@ -25,6 +27,25 @@ def clamp_slopes(alpha: torch.Tensor) -> torch.Tensor:
     every z (NaN becomes 0). Whatever an optimiser proposes goes through here before a sound
     bound uses it."""
     return alpha.nan_to_num(nan=0.0).clamp(0, 1)
+
+
+def ascend_slopes(alpha: list, bound, iters: int, lr: float, deadline: float | None = None) -> None:
+    """`iters` Adam steps (learning rate `lr`) raising `bound()`, summed, in the slopes `alpha`
+    (tensors that require grad, or None), each step followed by `clamp_slopes`; fewer if the
+    perf_counter clock passes `deadline`. Works in place on `alpha`."""
+    opt = torch.optim.Adam([a for a in alpha if a is not None], lr=lr)
+    for _ in range(iters):
+        if deadline is not None and time.perf_counter() > deadline:
+            break
+        with torch.enable_grad():
+            loss = -bound().sum()
+            opt.zero_grad()
+            loss.backward()
+        opt.step()
+        with torch.no_grad():
+            for a in alpha:
+                if a is not None:
+                    a.copy_(clamp_slopes(a))
 
 
 def back(params, m: int, Lam, const, x_lo, x_hi, bounds, alpha, beta=None, signs=None, minimisers=False):

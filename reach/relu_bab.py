@@ -58,7 +58,7 @@ import time
 import torch
 
 from .box import Box
-from .crown import CHOICE, back, output_lower
+from .crown import CHOICE, ascend_slopes, back, output_lower
 from .domains.deeppoly import DeepPoly
 from .network import Affine, Network
 from .property import LinearProperty
@@ -164,20 +164,8 @@ def tighten_hidden(dom: DeepPoly, spec: Network, input_box: Box, layer_bounds, i
             q1 = min(2 * k, q0 + block)
             alpha = [((bounds[i][1] > -bounds[i][0]).to(CHOICE).expand(q1 - q0, -1).unsqueeze(0).clone()
                       .requires_grad_(True) if i < m and params[i].relu else None) for i in range(len(params))]
-            opt = torch.optim.Adam([a for a in alpha if a is not None], lr=lr)
-            for _ in range(iters):
-                if deadline is not None and time.perf_counter() > deadline:
-                    break
-                with torch.enable_grad():
-                    loss = -back(params, m, W[q0:q1].unsqueeze(0), b[q0:q1].unsqueeze(0), x_lo, x_hi, chosen_over,
-                                  alpha).sum()
-                    opt.zero_grad()
-                    loss.backward()
-                opt.step()
-                with torch.no_grad():
-                    for a in alpha:
-                        if a is not None:
-                            a.clamp_(0, 1)
+            ascend_slopes(alpha, lambda: back(params, m, W[q0:q1].unsqueeze(0), b[q0:q1].unsqueeze(0), x_lo, x_hi,
+                                              chosen_over, alpha), iters, lr, deadline)
             for r0 in range(q0, q1, chunk):  # one box per row, so each row has its own slopes
                 r1 = min(q1, r0 + chunk)
                 cut = Network(spec.layers[:m] + [Affine(W64[r0:r1], b64[r0:r1], False)])

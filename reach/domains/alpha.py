@@ -34,7 +34,7 @@ import math
 import torch
 
 from ..box import Box
-from ..crown import CHOICE, back, clamp_slopes
+from ..crown import CHOICE, ascend_slopes, back
 from ..network import Network
 from .base import Domain, Result, interval_relu
 from .deeppoly import DeepPoly
@@ -118,17 +118,8 @@ class AlphaCrown(Domain):
                 alpha.append(start.unsqueeze(1).expand(-1, R, -1).clone().requires_grad_(True))
             else:
                 alpha.append(None)
-        opt = torch.optim.Adam([a for a in alpha if a is not None], lr=self.lr)
-        with torch.enable_grad():
-            for _ in range(self.iters):
-                loss = -back(params, len(params) - 1, rows, const, x_lo, x_hi, over, alpha).sum()
-                opt.zero_grad()
-                loss.backward()
-                opt.step()
-                with torch.no_grad():
-                    for a in alpha:
-                        if a is not None:
-                            a.copy_(clamp_slopes(a))
+        ascend_slopes(alpha, lambda: back(params, len(params) - 1, rows, const, x_lo, x_hi, over, alpha),
+                      self.iters, self.lr)
         rep = lambda t: t.repeat_interleave(R, dim=0)  # noqa: E731: box b's R copies, bound r = copy r
         boxes = Box(rep(box_lo), rep(box_hi), _check=False)
         given = [(rep(lo[part]), rep(hi[part])) for lo, hi in base.layer_bounds[:-1]] + [None]

@@ -7,7 +7,7 @@ import torch
 from hypothesis import given, settings
 
 import reach
-import reach.domains.alpha as alpha_module
+import reach.crown as crown_module
 import reach.domains.deeppoly as deeppoly_module
 from reach import AlphaCrown, Box, bounds, check, get_domain
 from reach.testing import candidate_points, check_sound, network_and_box, random_network
@@ -135,10 +135,10 @@ def test_deeppoly_clamps_whatever_slopes_it_is_given():
 
 
 def test_a_planted_wrong_slope_is_caught(monkeypatch):
-    """With the clamp to [0, 1] taken out (here and in DeepPoly) the optimiser's slopes leave the
-    range where relu(z) >= alpha z holds, and the soundness check finds outputs outside the
-    bounds: the tests above can see that bug."""
-    monkeypatch.setattr(alpha_module, "clamp_slopes", lambda a: a)
+    """With the clamp to [0, 1] taken out (in the optimiser, reach.crown, and in DeepPoly) the
+    optimiser's slopes leave the range where relu(z) >= alpha z holds, and the soundness check
+    finds outputs outside the bounds: the tests above can see that bug."""
+    monkeypatch.setattr(crown_module, "clamp_slopes", lambda a: a)
     monkeypatch.setattr(deeppoly_module, "clamp_slopes", lambda a: a)
     caught = 0
     for seed in range(6):
