@@ -79,8 +79,11 @@ class AlphaCrown(Domain):
         flat_lo, flat_hi = box.lower.reshape(-1, box.dim), box.upper.reshape(-1, box.dim)
         for part in torch.split(idx, self._boxes_per_pass(network)):
             lo, hi = self._optimised(network, base, part, flat_lo[part], flat_hi[part])
-            z_lo[part] = torch.maximum(z_lo[part], lo)
-            z_hi[part] = torch.minimum(z_hi[part], hi)
+            new_lo, new_hi = torch.maximum(z_lo[part], lo), torch.minimum(z_hi[part], hi)
+            # in unsound mode, crossed bounds come from rounding neither charges: keep DeepPoly's
+            crossed = (new_lo > new_hi) & (not self.sound)
+            z_lo[part] = torch.where(crossed, z_lo[part], new_lo)
+            z_hi[part] = torch.where(crossed, z_hi[part], new_hi)
         x_lo, x_hi = interval_relu(z_lo, z_hi) if network.layers[-1].relu else (z_lo, z_hi)
         out = self.finish(x_lo, x_hi, box.batch_shape, box.empty.reshape(-1))
         res = Result(out, base.layer_bounds[:-1] + [(z_lo, z_hi)], base.input)
@@ -127,5 +130,13 @@ class AlphaCrown(Domain):
         with torch.no_grad():
             out = self.deeppoly.run(network, boxes, given=given, alpha=slopes, output_only=True)
         lo, hi = out.layer_bounds[-1]
+        if not self.sound:
+            # a run whose given bounds crossed its own by rounding (the same bounds summed in
+            # another order, neither charging it) marks its box infeasible and leaves
+            # placeholders: not a bound. In sound mode two sound enclosures of a non-empty box
+            # cannot cross; if they did (a bug), the result would cross too and show it.
+            bad = out.extra["infeasible"].unsqueeze(1)
+            lo = torch.where(bad, -math.inf, lo)
+            hi = torch.where(bad, math.inf, hi)
         # each run is sound for every output; bound r's slopes were chosen for one of them
         return lo.view(P, R, m).amax(dim=1), hi.view(P, R, m).amin(dim=1)

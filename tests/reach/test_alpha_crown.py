@@ -2,6 +2,9 @@
 float32 and float64, tiny and realistic networks), never looser than DeepPoly, tighter where
 there is something to choose, and caught by these tests when a slope outside [0, 1] is used."""
 
+import json
+from pathlib import Path
+
 import pytest
 import torch
 from hypothesis import given, settings
@@ -159,3 +162,21 @@ def test_check_and_split_by_ratio_accept_it():
     assert res.verdict in ("holds", "violated")
     dp = check(net, box, target, domain="deeppoly", timeout=60)
     assert res.verdict == dp.verdict
+
+
+def test_the_case_ci_found_a_crossing_in_unsound_mode():
+    """Regression (a hypothesis example from CI, kept in tests/reach/data): a 5-13-1-4-1 network
+    on a box flat in four of its inputs. In sound=False mode DeepPoly's bounds are exact there
+    (zero width); the recomputation's interval chain, summed in another order, crossed them by
+    rounding, so the run marked its box infeasible, and its placeholder bounds were intersected
+    in: lower 0.178 > upper -0.162 around the output 0.137. In unsound mode such runs are now
+    ignored (in sound mode two sound enclosures cannot cross)."""
+    data = Path(__file__).parent / "data"
+    net = reach.Network.load(data / "alpha_crown_flat_box.pt")
+    corners = json.loads((data / "alpha_crown_flat_box.json").read_text())
+    box = Box(torch.tensor([float.fromhex(v) for v in corners["lower"]], dtype=torch.float64),
+              torch.tensor([float.fromhex(v) for v in corners["upper"]], dtype=torch.float64))
+    _check(net, box, iters=8)
+    out = bounds(net, box, "alpha-crown", sound=False, iters=1)
+    y = net(box.sample(1000, torch.Generator().manual_seed(0)))
+    assert (y >= out.lower - 1e-9).all() and (y <= out.upper + 1e-9).all()
