@@ -228,20 +228,7 @@ class _Falsifier:
             return found
         k = min(self.starts, S)
         best = m.topk(k, dim=1, largest=False).indices  # (N, k)
-        x = torch.gather(x, 1, best.unsqueeze(-1).expand(N, k, n))
-        for step in range(self.steps):
-            x = x.detach().requires_grad_(True)
-            (g,) = torch.autograd.grad(self._margin(x).sum(), x)
-            alpha = 0.25 * (1 - step / self.steps) + 0.02
-            x = x.detach() - alpha * w * torch.sign(g)
-            x = torch.minimum(torch.maximum(x, lo.unsqueeze(1)), hi.unsqueeze(1))
-            with torch.no_grad():
-                m = self._margin(x)
-            self.points += N * k
-            found = self._confirm_hits(x, m, lo, hi)
-            if found is not None:
-                return found
-        return None
+        return self._descend(torch.gather(x, 1, best.unsqueeze(-1).expand(N, k, n)), lo, hi, self.steps)
 
     def targeted(self, steps: int = 100, restarts: int = 8, sample_flops: int = 1 << 26):
         """A stronger search, once per `check`, over the whole input box. First a wide sample:
@@ -273,21 +260,30 @@ class _Falsifier:
             return found[0], found[1]
         k = min(restarts, M)
         starts = per[0].topk(k, dim=0, largest=False).indices.t()  # (J, k): each polytope's best points
-        x = x[0][starts]  # (J, k, n)
-        own = torch.arange(J)
-        box_lo, box_hi = lo.expand(J, n), hi.expand(J, n)
+        found = self._descend(x[0][starts], lo.expand(J, n), hi.expand(J, n), steps, own=True)  # from (J, k, n)
+        return None if found is None else (found[0], found[1])
+
+    def _descend(self, x, lo, hi, steps: int, own: bool = False):
+        """Projected signed-gradient steps from the points x (N, k, n), row i inside [lo_i, hi_i]
+        ((N, n) each), with a step that shrinks from a quarter of the box's width; after each,
+        the hits are confirmed. The objective is the smallest margin over the unsafe polytopes,
+        or with `own` (N = J) polytope i's margin for row i. A confirmed (counterexample,
+        output, row index) or None."""
+        w, lo_, hi_ = (hi - lo).unsqueeze(1), lo.unsqueeze(1), hi.unsqueeze(1)
+        rows = torch.arange(x.shape[0])
         for step in range(steps):
             x = x.detach().requires_grad_(True)
-            per = self.prop.margins(self.net(x) @ self.C32.t())  # (J, k, J)
-            (g,) = torch.autograd.grad(per[own, :, own].sum(), x)
+            per = self.prop.margins(self.net(x) @ self.C32.t())  # (N, k, J)
+            objective = per[rows, :, rows] if own else per.min(dim=-1).values
+            (g,) = torch.autograd.grad(objective.sum(), x)
             alpha = 0.25 * (1 - step / steps) + 0.02
-            x = torch.minimum(torch.maximum(x.detach() - alpha * w * torch.sign(g), lo), hi)
+            x = torch.minimum(torch.maximum(x.detach() - alpha * w * torch.sign(g), lo_), hi_)
             with torch.no_grad():
-                m = self.prop.margins(self.net(x) @ self.C32.t()).min(dim=-1).values
-            self.points += J * k
-            found = self._confirm_hits(x, m, box_lo, box_hi)
+                m = self._margin(x)
+            self.points += x.shape[0] * x.shape[1]
+            found = self._confirm_hits(x, m, lo, hi)
             if found is not None:
-                return found[0], found[1]
+                return found
         return None
 
     def _confirm_hits(self, x, m, lo, hi):
@@ -391,7 +387,7 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
         stats["domain_calls"] += 1
         stats["domain_boxes"] += lo.shape[0]
         proved = prop.proved_by(res.output.lower)
-        lin = res.extra.get("linear") if combine_rows and not prop._single_rows else None
+        lin = res.extra.get("linear") if combine_rows and prop.multi_row else None
         if lin is not None and not bool(proved.all()):
             idx = torch.nonzero(~proved).squeeze(1)
             ex = prop.excluded(res.output.lower[idx]) | prop.excluded_by_combination(

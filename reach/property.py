@@ -69,7 +69,11 @@ class LinearProperty:
         for j, k in enumerate(sizes):
             self._rows[j, :k] = torch.arange(start, start + k)
             start += k
-        self._single_rows = kmax == 1
+
+    @property
+    def multi_row(self) -> bool:
+        """Whether some polytope has two or more rows (what `excluded_by_combination` can help)."""
+        return self._rows.shape[1] > 1
 
     @classmethod
     def outside_box(cls, target: Box) -> "LinearProperty":
@@ -101,7 +105,7 @@ class LinearProperty:
         """From row values C y (..., K): per polytope the largest `(A_j y - b_j)` row, (..., J).
         A point is in polytope j when its margin is <= 0 (< 0 if strict)."""
         r = cy - self.d.to(cy.dtype)
-        if self._single_rows:
+        if not self.multi_row:
             return r
         pad = torch.cat([r, torch.full_like(r[..., :1], -torch.inf)], dim=-1)
         return pad[..., self._rows].amax(dim=-1)  # (..., J, k_max) -> (..., J)
@@ -142,47 +146,48 @@ class LinearProperty:
         different rows separate different parts of the box (ACAS Xu's "y_0 is maximal"
         polytopes). lam is chosen on the simplex by `steps` exponentiated-gradient steps on
         min over the box of the combined linear bound (concave in lam), keeping the best, then
-        the best is evaluated in float64 with its rounding charged (4 gamma_{n+2k+4} times the
-        sum of the magnitudes of every term), so only the chosen lam is heuristic. Polytopes of
+        the best is evaluated in float64 with its rounding charged (4 gamma_{n+2k+4} times the sum
+        of the magnitudes of every term, k the most rows of any polytope), so only the chosen lam
+        is heuristic. All polytopes at once, their rows padded to k with zero rows. Polytopes of
         one row give False (their linear bound is never better than the concretised one)."""
         B, K, n = lower_A.shape
-        out = torch.zeros(B, len(self.A), dtype=torch.bool, device=lower_A.device)
-        A64, b64 = lower_A.to(torch.float64), lower_b.to(torch.float64)
-        lo, hi = lo.to(torch.float64), hi.to(torch.float64)
-        d = self.d.to(device=lower_A.device)
-        mag = torch.maximum(lo.abs(), hi.abs())
-        start = 0
-        for j, Aj in enumerate(self.A):
-            k = Aj.shape[0]
-            rows = slice(start, start + k)
-            start += k
-            if k < 2 or B == 0:
-                continue
-            A, c = A64[:, rows], b64[:, rows] - d[rows]  # (B, k, n), (B, k)
+        J, kmax = self._rows.shape
+        multi = torch.tensor([A.shape[0] >= 2 for A in self.A], device=lower_A.device)
+        if B == 0 or not bool(multi.any()):
+            return torch.zeros(B, J, dtype=torch.bool, device=lower_A.device)
+        # every polytope's rows side by side, padded with a zero row (its multiplier stays 0)
+        rows = self._rows.to(lower_A.device)
+        A64 = torch.cat([lower_A.to(torch.float64), lower_A.new_zeros((B, 1, n), dtype=torch.float64)], dim=1)
+        c64 = lower_b.to(torch.float64) - self.d.to(device=lower_A.device, dtype=torch.float64)
+        c64 = torch.cat([c64, c64.new_zeros((B, 1))], dim=1)
+        A, c = A64[:, rows], c64[:, rows]  # (B, J, k_max, n), (B, J, k_max)
+        real = (rows < K).to(torch.float64)  # (J, k_max)
+        lo, hi = lo.to(torch.float64).unsqueeze(1), hi.to(torch.float64).unsqueeze(1)  # (B, 1, n)
 
-            def value(lam):
-                g = torch.einsum("bk,bkn->bn", lam, A)
-                return (lam * c).sum(-1) + torch.minimum(g * lo, g * hi).sum(-1), g
+        def value(lam):  # min over the box of sum_r lam_r (lower_A_r x + lower_b_r - d_r): (B, J)
+            g = torch.einsum("bjk,bjkn->bjn", lam, A)
+            return (lam * c).sum(-1) + torch.minimum(g * lo, g * hi).sum(-1), g
 
-            lam = torch.full((B, k), 1.0 / k, dtype=torch.float64, device=A.device)
-            best_v, _ = value(lam)
-            best = lam
-            for t in range(steps):
-                v, g = value(lam)
-                better = v > best_v
-                best_v = torch.where(better, v, best_v)
-                best = torch.where(better.unsqueeze(1), lam, best)
-                grad = c + torch.einsum("bkn,bn->bk", A, torch.where(g > 0, lo, hi))
-                scale = grad.abs().amax(dim=1, keepdim=True).clamp(min=1e-300)
-                lam = lam * torch.exp(grad / scale * (2.0 / math.sqrt(t + 1)))
-                lam = lam / lam.sum(dim=1, keepdim=True)
+        lam = (real / real.sum(dim=1, keepdim=True)).expand(B, J, kmax)
+        best_v = torch.full((B, J), -math.inf, dtype=torch.float64, device=A.device)
+        best = lam
+        for t in range(steps + 1):
             v, g = value(lam)
-            best = torch.where((v > best_v).unsqueeze(1), lam, best)
-            v, g = value(best)
-            size = (best * c.abs()).sum(-1) + (torch.einsum("bk,bkn->bn", best, A.abs()) * mag).sum(-1)
-            charge = 4 * gamma(n + 2 * k + 4, torch.float64) * size + 4 * torch.finfo(torch.float64).tiny
-            out[:, j] = (v - charge) > 0
-        return out
+            better = v > best_v
+            best_v = torch.where(better, v, best_v)
+            best = torch.where(better.unsqueeze(-1), lam, best)
+            if t == steps:
+                break
+            grad = c + torch.einsum("bjkn,bjn->bjk", A, torch.where(g > 0, lo, hi))
+            scale = grad.abs().amax(dim=-1, keepdim=True).clamp(min=1e-300)
+            lam = lam * torch.exp(grad / scale * (2.0 / math.sqrt(t + 1)))
+            lam = lam / lam.sum(dim=-1, keepdim=True)
+        v, g = value(best)  # once more, for the rounding charge of the lam kept
+        mag = torch.maximum(lo.abs(), hi.abs())
+        size = (best * c.abs()).sum(-1) + (torch.einsum("bjk,bjkn->bjn", best, A.abs()) * mag).sum(-1)
+        # the padded zeros add exactly, but the charge counts them (any summation order)
+        charge = 4 * gamma(n + 2 * kmax + 4, torch.float64) * size + 4 * torch.finfo(torch.float64).tiny
+        return ((v - charge) > 0) & multi
 
     def __repr__(self) -> str:
         return f"LinearProperty({len(self.A)} polytopes, {self.C.shape[0]} rows, n_out={self.n_out}{', strict' if self.strict else ''})"

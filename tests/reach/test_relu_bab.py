@@ -235,3 +235,61 @@ def test_tightened_hidden_bounds_do_not_depend_on_the_memory_budget():
         if a is not None:
             torch.testing.assert_close(a[0], b[0], rtol=1e-5, atol=1e-6)
             torch.testing.assert_close(a[1], b[1], rtol=1e-5, atol=1e-6)
+
+
+def _search_misses(monkeypatch, within=None):
+    """Runs a real ReLU search (`check(split="relu")`, inherited bounds on) while recording every
+    subdomain's hidden-layer bounds as `_bound` returns them (its split constraints, the bounds it
+    inherited and tighten_hidden's); then counts the (subdomain, point) pairs where a sampled
+    point or vertex of the box that satisfies the subdomain's splits has a pre-activation outside
+    those bounds. `within` replaces `_within` (to plant a bug). Returns (misses, subdomains seen,
+    deepest split count)."""
+    from reach import relu_bab
+
+    net, box, prop = _needs_relu_splits(fraction=0.01)
+    seen, original = [], relu_bab._bound
+
+    def recording(dom, spec, input_box, phases, known=None):
+        out = original(dom, spec, input_box, phases, known)
+        seen.append((phases.clone(), out[1].double(), out[2].double(), out[0].extra["infeasible"].clone()))
+        return out
+
+    monkeypatch.setattr(relu_bab, "_bound", recording)
+    if within is not None:
+        monkeypatch.setattr(relu_bab, "_within", within)
+    reach.check(net, box, prop, split="relu", max_leaves=300)
+    corners = torch.cartesian_prod(*[torch.stack([box.lower[i], box.upper[i]]) for i in range(box.dim)])
+    x = torch.cat([box.sample(4000, torch.Generator().manual_seed(0)).reshape(-1, box.dim), corners])
+    misses, depth = 0, 0
+    for ev in (torch.float64, torch.float32):
+        z = _pre_activations(net, x.to(ev))[0].double()  # (M, H)
+        for phases, lo, hi, infeasible in seen:
+            p = phases.unsqueeze(1)  # (B, 1, H)
+            sat = (((z >= 0) | (p != 1)) & ((z <= 0) | (p != -1))).all(dim=-1)  # (B, M)
+            out = ((z < lo.unsqueeze(1)) | (z > hi.unsqueeze(1))).any(dim=-1)  # (B, M)
+            misses += int((sat & (out | infeasible.unsqueeze(1))).sum())
+            depth = max(depth, int((phases != 0).sum(dim=1).max()))
+    return misses, sum(s[0].shape[0] for s in seen), depth
+
+
+def test_inherited_bounds_hold_in_every_subdomain_of_a_real_search(monkeypatch):
+    misses, subdomains, depth = _search_misses(monkeypatch)
+    assert subdomains > 20 and depth >= 3, (subdomains, depth)  # the search went deep enough to inherit
+    assert misses == 0, misses
+
+
+def test_a_planted_over_tight_inheritance_is_caught(monkeypatch):
+    """Inherited bounds narrowed by a quarter of their width on each side (a child trusting bounds
+    its parent did not prove): the check above sees the points they leave out."""
+    from reach import relu_bab
+
+    original = relu_bab._within
+
+    def narrowed(known, inherited, spec):
+        if inherited is not None:
+            w = inherited[1] - inherited[0]
+            inherited = (inherited[0] + 0.25 * w, inherited[1] - 0.25 * w)
+        return original(known, inherited, spec)
+
+    misses, _, _ = _search_misses(monkeypatch, narrowed)
+    assert misses > 0

@@ -100,3 +100,29 @@ def test_check_gives_the_same_verdicts_with_fewer_leaves(seed):
         assert with_.stats["leaves"] <= without.stats["leaves"]
     if seed == 3:  # measured: 58 against 81 leaves; the combination must be doing the proving
         assert with_.stats["proved_by_combination"] > 0 and with_.stats["leaves"] < 0.8 * without.stats["leaves"]
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_polytopes_of_different_sizes_are_decided_as_each_alone(seed):
+    """The polytopes are combined side by side, padded to the largest: each one's answer is the
+    one a property holding it alone gives (the padding and the neighbours change nothing)."""
+    g = torch.Generator().manual_seed(seed)
+    sizes, n_out, n, B = [1, 3, 2, 4], 3, 4, 64
+    polys = [(torch.randn(k, n_out, generator=g, dtype=torch.float64), torch.randn(k, generator=g, dtype=torch.float64))
+             for k in sizes]
+    prop = LinearProperty(polys)
+    K = sum(sizes)
+    A = torch.randn(B, K, n, generator=g, dtype=torch.float64)
+    b = torch.randn(B, K, generator=g, dtype=torch.float64) + 1.0
+    lo = -torch.rand(B, n, generator=g, dtype=torch.float64)
+    hi = torch.rand(B, n, generator=g, dtype=torch.float64)
+    got = prop.excluded_by_combination(A, b + prop.d, lo, hi)  # rows' margins C y - d bounded below by A x + b
+    assert got.shape == (B, len(sizes))
+    assert not bool(got[:, 0].any())  # one row: never by combination
+    start = 0
+    for j, (k, pj) in enumerate(zip(sizes, polys)):
+        alone = LinearProperty([pj]).excluded_by_combination(A[:, start : start + k], (b + prop.d)[:, start : start + k],
+                                                            lo, hi)[:, 0]
+        start += k
+        assert torch.equal(got[:, j], alone), j
+    assert bool(got[:, 1:].any())  # some of the cases are decided (the test compares something)
