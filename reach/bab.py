@@ -39,7 +39,8 @@ from .box import Box
 from .domains import get_domain
 from .network import Network
 from .property import LinearProperty
-from .relu_bab import check_relu, hidden_widths, relu_batch_size
+from .domains.deeppoly import DeepPoly
+from .relu_bab import check_relu, hidden_widths, per_layer, relu_batch_size
 
 __all__ = ["check", "CheckResult", "split_by_ratio", "RatioResult", "SPLITS", "CHECK_SPLITS", "AUTO_INPUT_DIMS",
            "RATIO_DENOMINATORS"]
@@ -302,7 +303,8 @@ class _Falsifier:
 def check(network: Network, input_box: Box, target: Box | LinearProperty, domain: str = "deeppoly", *,
           split: str = "smear", max_leaves: int = 4096, timeout: float | None = None, batch_size: int | None = None,
           split_dims: Sequence[int] | None = None, attack_samples: int = 64, seed: int = 0,
-          max_frontier: int | None = None, combine_rows: bool = True, **domain_options) -> CheckResult:
+          max_frontier: int | None = None, combine_rows: bool = True, inherit_bounds: bool = True,
+          **domain_options) -> CheckResult:
     """Decide whether every output of `network` on `input_box` lies in `target` (a Box: the
     outputs must stay inside it; or a LinearProperty: no output may enter its unsafe set).
 
@@ -320,7 +322,11 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
     buffers would pass 256 MB, e.g. 9 on 784-256-256-10). `combine_rows` (input splitting, a
     domain with linear bounds: `deeppoly`, `alpha-crown`): a leaf none of whose single rows
     excludes a polytope of several rows may still be proved by a convex combination of the
-    rows' linear bounds (LinearProperty.excluded_by_combination)."""
+    rows' linear bounds (LinearProperty.excluded_by_combination). `inherit_bounds` (input
+    splitting with deeppoly): each leaf's hidden-layer bounds start from its parent's (sound,
+    the leaf being part of the parent), so the neurons its parent proved stable are not
+    back-substituted again (DeepPoly's `known`); kept beside the open leaves in float32, rounded
+    outward, which the default `max_frontier` counts."""
     t0 = time.perf_counter()
     if not isinstance(network, Network):
         raise TypeError(f"check: network must be a reach.Network, got {type(network).__name__}")
@@ -358,9 +364,11 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
         whole = Box(input_box.lower.unsqueeze(0), input_box.upper.unsqueeze(0), _check=False)
         return CheckResult(verdict, cex, cex_out, whole, [verdict], stats)
     batch_size = relu_batch_size(network.with_spec(prop.C)) if batch_size is None else batch_size
-    if max_frontier is None:
-        max_frontier = max(2, _FRONTIER_BYTES // (16 * network.input_dim))  # lower and upper in float64
     dom = get_domain(domain, sound=True, dtype=torch.float64, **domain_options)
+    H = sum(hidden_widths(network))
+    inherit = inherit_bounds and isinstance(dom, DeepPoly) and H > 0
+    if max_frontier is None:  # lower and upper in float64, with `inherit` the parents' hidden bounds in float32
+        max_frontier = max(2, _FRONTIER_BYTES // (16 * network.input_dim + (8 * H if inherit else 0)))
     spec = network.with_spec(prop.C)  # bound the property's rows directly (tighter than y, then C y)
     d = prop.d
 
@@ -372,6 +380,7 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
         return per.min(dim=1).values
 
     open_lo, open_hi = input_box.lower.unsqueeze(0), input_box.upper.unsqueeze(0)
+    open_k = None  # with `inherit`, after the root: the open leaves' parents' hidden bounds ((N, H), (N, H))
     done_lo, done_hi, done_v = [], [], []
     stats = {"rounds": 0, "domain_calls": 0, "domain_boxes": 0, "attack_points": 0, "splits": 0, "split": split}
     verdict, cex, cex_out = None, None, None
@@ -383,7 +392,12 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
         stats["rounds"] += 1
         lo, hi = open_lo[:batch_size], open_hi[:batch_size]
         rest_lo, rest_hi = open_lo[batch_size:], open_hi[batch_size:]
-        res = dom.run(spec, Box(lo, hi, _check=False))
+        known = None
+        if open_k is not None:
+            known = [None if l is None else (l, u) for l, u in zip(per_layer(open_k[0][:batch_size], spec),
+                                                                  per_layer(open_k[1][:batch_size], spec))]
+            open_k = (open_k[0][batch_size:], open_k[1][batch_size:])
+        res = dom.run(spec, Box(lo, hi, _check=False), known=known) if inherit else dom.run(spec, Box(lo, hi, _check=False))
         stats["domain_calls"] += 1
         stats["domain_boxes"] += lo.shape[0]
         proved = prop.proved_by(res.output.lower)
@@ -438,7 +452,16 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
                 kid_lo, kid_hi = _halve(lo_t[:room], hi_t[:room], dims)
                 stats["splits"] += room
                 rest_lo, rest_hi = torch.cat([rest_lo, kid_lo]), torch.cat([rest_hi, kid_hi])
+                if inherit:  # both children (left halves first, as _halve) start from this leaf's bounds
+                    relu = [b for b, layer in zip(r_sub.layer_bounds, spec.layers) if layer.relu]
+                    flat = Box(torch.cat([b[0] for b in relu], dim=1), torch.cat([b[1] for b in relu], dim=1),
+                               _check=False).to(torch.float32)  # rounded outward: half the memory
+                    k_lo, k_hi = flat.lower, flat.upper
+                    if open_k is None:
+                        open_k = (k_lo[:0], k_hi[:0])
+                    open_k = (torch.cat([open_k[0], k_lo, k_lo]), torch.cat([open_k[1], k_hi, k_hi]))
         open_lo, open_hi = rest_lo, rest_hi
+        stats["max_open"] = max(stats.get("max_open", 1), open_lo.shape[0])
     if open_lo.shape[0]:  # stopped by the timeout
         done_lo.append(open_lo)
         done_hi.append(open_hi)

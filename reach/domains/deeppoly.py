@@ -200,6 +200,15 @@ def _shared_relu_step(P: torch.Tensor, N: torch.Tensor, relax: ReluRelaxation, W
     return out
 
 
+def _intersect_known(z_lo: torch.Tensor, z_hi: torch.Tensor, bounds: LayerBounds, dtype: torch.dtype) -> LayerBounds:
+    """[z_lo, z_hi] within `bounds` (sound bounds of the same pre-activation, in any dtype: rounded
+    outward to `dtype`), per box; a box whose intersection would be empty keeps [z_lo, z_hi]."""
+    g = Box(bounds[0].to(z_lo.device), bounds[1].to(z_lo.device), _check=False).to(dtype)
+    lo, hi = torch.maximum(z_lo, g.lower), torch.minimum(z_hi, g.upper)
+    bad = (lo > hi).any(dim=1, keepdim=True)
+    return torch.where(bad, z_lo, lo), torch.where(bad, z_hi, hi)
+
+
 def _matmul(M: torch.Tensor, W: torch.Tensor, out: torch.Tensor | None) -> torch.Tensor:
     """M (..., n) @ W (n, m) as one matrix product over M's rows, into `out` if given."""
     rows = M.view(-1, M.shape[-1])
@@ -486,7 +495,7 @@ class DeepPoly(Domain):
     # ------------------------------------------------------------------ entry point
     def run(self, network: Network, box: Box, given: list[LayerBounds | None] | None = None,
             branching_scores: bool = False, alpha: list | None = None, lagrange: list | None = None,
-            output_only: bool = False) -> Result:
+            output_only: bool = False, known: list[LayerBounds | None] | None = None) -> Result:
         """`given[k]`, if set, are known sound bounds of layer k's pre-activation (e.g. from LP)
         that are intersected in before the relaxation is chosen; or constraints on it (ReLU
         splits, reach.relu_bab: [0, inf) active, (-inf, 0] inactive), which restrict the bounds
@@ -500,7 +509,14 @@ class DeepPoly(Domain):
         `alpha[k]` (B, n_k), lower slopes of layer k's unstable neurons, clamped to [0, 1]
         (relu(z) >= alpha z for those); `lagrange[k]` (B, n_out, n_k), multipliers of the
         output chain (_backsubstitute); `output_only=True` back-substitutes the output layer only,
-        the hidden layers keeping interval bounds intersected with `given` (pass sound ones)."""
+        the hidden layers keeping interval bounds intersected with `given` (pass sound ones).
+
+        `known[k]`, if set, are sound bounds of layer k's pre-activation already proved for every
+        box of the batch (reach.check's input splitting passes each leaf its parent's): they are
+        intersected in *before* the neurons to back-substitute are chosen, so a neuron they show
+        stable is not back-substituted (it keeps the interval bounds intersected with them; its
+        ReLU is exact either way). Where the two would cross (rounding; a wrong `known`), the
+        box keeps its own bounds."""
         lo, hi, batch_shape, empty = self.prepare(network, box)
         params = network.params(self.dtype, lo.device)
         L = len(params)
@@ -532,6 +548,8 @@ class DeepPoly(Domain):
                 ibp_z = (z_lo, z_hi)
             tightened = False  # z's bounds made tighter than ibp_z here
             last = k == L - 1
+            if known is not None and known[k] is not None and not last:
+                z_lo, z_hi = _intersect_known(z_lo, z_hi, known[k], self.dtype)
             if k > 0 and (last or not output_only):
                 unstable = (z_lo < 0) & (z_hi > 0)
                 every = last or not p.relu or self.refine_stable
