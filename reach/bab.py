@@ -344,6 +344,9 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
     if max_leaves < 1 or (batch_size is not None and batch_size < 1) or (max_frontier is not None and max_frontier < 2):
         raise ValueError(f"check: max_leaves and batch_size must be >= 1 and max_frontier >= 2, got {max_leaves}, "
                          f"{batch_size} and {max_frontier}")
+    dtype = domain_options.pop("dtype", torch.float64)
+    if dtype not in (torch.float32, torch.float64):
+        raise ValueError(f"check: dtype must be torch.float32 or torch.float64, got {dtype!r}")
     mask = _split_mask(input_box, split_dims)
     if split == "auto":
         relu_ok = domain == "deeppoly" and sum(hidden_widths(network)) > 0
@@ -358,13 +361,13 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
                              f"got {domain!r}")
         verdict, cex, cex_out, stats = check_relu(network, input_box, prop, falsifier, max_leaves=max_leaves,
                                                   max_frontier=max_frontier, timeout=timeout, batch_size=batch_size,
-                                                  t0=t0, **domain_options)
+                                                  t0=t0, dtype=dtype, **domain_options)
         stats["split"] = "relu"
         stats["seconds"] = time.perf_counter() - t0
         whole = Box(input_box.lower.unsqueeze(0), input_box.upper.unsqueeze(0), _check=False)
         return CheckResult(verdict, cex, cex_out, whole, [verdict], stats)
     batch_size = relu_batch_size(network.with_spec(prop.C)) if batch_size is None else batch_size
-    dom = get_domain(domain, sound=True, dtype=torch.float64, **domain_options)
+    dom = get_domain(domain, sound=True, dtype=dtype, **domain_options)
     H = sum(hidden_widths(network))
     inherit = inherit_bounds and isinstance(dom, DeepPoly) and H > 0
     if max_frontier is None:  # lower and upper in float64, with `inherit` the parents' hidden bounds in float32

@@ -127,8 +127,10 @@ class LinearProperty:
 
     def excluded(self, lower: torch.Tensor) -> torch.Tensor:
         """bool (..., J): per polytope, whether the sound lower bounds of the rows C y (..., K)
-        put one of its rows above its b."""
-        r = lower - self.d.to(lower.dtype)
+        put one of its rows above its b. Compared in float64 (float32 bounds convert exactly; b
+        rounded to float32 could move below a row's true b)."""
+        lower = lower.to(torch.float64)
+        r = lower - self.d.to(lower.device)
         sep = (r >= 0) if self.strict else (r > 0)  # the row's constraint cannot hold
         J = len(self.A)
         per = torch.zeros((*r.shape[:-1], J), dtype=torch.float64)
