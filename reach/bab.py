@@ -231,7 +231,29 @@ class _Falsifier:
         best = m.topk(k, dim=1, largest=False).indices  # (N, k)
         return self._descend(torch.gather(x, 1, best.unsqueeze(-1).expand(N, k, n)), lo, hi, self.steps)
 
-    def targeted(self, steps: int = 100, restarts: int = 8, sample_flops: int = 1 << 26):
+    TARGETED = {"steps": 100, "restarts": 8, "sample_flops": 1 << 26}
+
+    def _targeted_samples(self, sample_flops: int) -> int:
+        per_point = sum(layer.W.numel() for layer in self.net.layers)
+        return max(64, min(65536, sample_flops // max(1, per_point)))
+
+    def targeted_due(self, boxes_bounded: int) -> bool:
+        """Whether the targeted attack should run now, after the search has bounded
+        `boxes_bounded` boxes or subdomains: once, when that work has cost about as much as the
+        attack will (so it never dominates a search it does not shorten: on ACAS Xu's easy
+        instances it took 70% of the time when it ran in the first round). Deterministic: the
+        costs are counted in forward passes of the network, a DeepPoly box or subdomain as many
+        as the network has hidden neurons (its back-substitution runs one row per unstable
+        neuron), the attack as its samples plus three per descent step and point."""
+        if self.targeted_done:
+            return False
+        t = self.TARGETED
+        cost = self._targeted_samples(t["sample_flops"]) + 3 * t["steps"] * len(self.prop.A) * t["restarts"]
+        H = sum(layer.W.shape[0] for layer in self.net.layers[:-1])
+        return boxes_bounded * max(1, H) >= cost
+
+    def targeted(self, steps: int = TARGETED["steps"], restarts: int = TARGETED["restarts"],
+                 sample_flops: int = TARGETED["sample_flops"]):
         """A stronger search, once per `check`, over the whole input box. First a wide sample:
         as many uniform points as `sample_flops` multiply-adds of the network allow (5,162 on
         ACAS Xu's networks, 126 on mnist_fc 256x6; 64 to 65,536). Then, for each
@@ -249,8 +271,7 @@ class _Falsifier:
         lo, hi = self.box.lower.float(), self.box.upper.float()
         J, n = len(self.prop.A), lo.shape[0]
         w = hi - lo
-        per_point = sum(layer.W.numel() for layer in self.net.layers)
-        M = max(64, min(65536, sample_flops // max(1, per_point)))
+        M = self._targeted_samples(sample_flops)
         with torch.no_grad():
             x = lo + torch.rand(1, M, n, generator=self.gen, dtype=torch.float64).float() * w
             x[:, 0] = (lo + hi) / 2
@@ -420,17 +441,29 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
         lo_t, hi_t = lo[todo], hi[todo]
         if lo_t.shape[0]:
             found = falsifier.search(lo_t, hi_t)
-            if found is None and stats["rounds"] == 1 and lo_t.shape[0] == 1:  # the input box itself
-                hit = falsifier.targeted()
-                found = None if hit is None else (hit[0], hit[1], 0)
+            if found is None and falsifier.targeted_due(stats["domain_boxes"]):
+                hit = falsifier.targeted()  # over the whole input box: the open leaf holding it is found below
+                found = None if hit is None else (hit[0], hit[1], None)
             stats["attack_points"] = falsifier.points
             if found is not None:
                 cex, cex_out, leaf = found
-                keep = torch.ones(lo_t.shape[0], dtype=torch.bool)
-                keep[leaf] = False
-                done_lo += [lo_t[leaf : leaf + 1], lo_t[keep], rest_lo]
-                done_hi += [hi_t[leaf : leaf + 1], hi_t[keep], rest_hi]
-                done_v += ["violated"] + ["unknown"] * (int(keep.sum()) + rest_lo.shape[0])
+                all_lo, all_hi = torch.cat([lo_t, rest_lo]), torch.cat([hi_t, rest_hi])
+                if leaf is None:  # a counterexample lies in no proved leaf: in an open one, or one closed unknown
+                    inside = torch.nonzero(Box(all_lo, all_hi, _check=False).contains(cex)).flatten()
+                    leaf = int(inside[0]) if inside.numel() else None
+                if leaf is None:
+                    closed = Box(torch.cat(done_lo), torch.cat(done_hi), _check=False).contains(cex)
+                    j = next(i for i in torch.nonzero(closed).flatten().tolist() if done_v[i] == "unknown")
+                    done_v[j] = "violated"
+                    done_lo.append(all_lo)
+                    done_hi.append(all_hi)
+                    done_v += ["unknown"] * all_lo.shape[0]
+                else:
+                    keep = torch.ones(all_lo.shape[0], dtype=torch.bool)
+                    keep[leaf] = False
+                    done_lo += [all_lo[leaf : leaf + 1], all_lo[keep]]
+                    done_hi += [all_hi[leaf : leaf + 1], all_hi[keep]]
+                    done_v += ["violated"] + ["unknown"] * int(keep.sum())
                 open_lo, open_hi = rest_lo[:0], rest_hi[:0]
                 verdict = "violated"
                 break

@@ -374,8 +374,9 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
         stats["closed"] += float((2.0 ** -(phases[proved] != 0).sum(dim=1).double()).sum())
         stats["infeasible"] += int(infeasible.sum())
         found = falsifier.search(lo_box, hi_box)
-        if found is None and not bool(proved.all()):
-            found = falsifier.targeted()  # once, in the first round that leaves a subdomain open
+        # once, when the search has cost about what it costs (a subdomain is bounded 1 + optimise times)
+        if found is None and not bool(proved.all()) and falsifier.targeted_due(stats["domain_boxes"] * (1 + optimise)):
+            found = falsifier.targeted()
         stats["attack_points"] = falsifier.points
         if found is not None:
             stats["leaves"] = created

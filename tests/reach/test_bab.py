@@ -326,3 +326,40 @@ def test_the_targeted_attack_confirms_what_it_returns_and_runs_once():
     assert fal.targeted() is None  # once per search
     safe = LinearProperty([(A2, torch.tensor([-float(ex.upper[2]) - 1.0], dtype=torch.float64))])
     assert _Falsifier(net, safe, box, 64, torch.Generator().manual_seed(0)).targeted() is None
+
+
+def test_the_targeted_attack_waits_until_the_search_has_cost_as_much():
+    from reach.bab import _Falsifier
+    from reach.testing import random_network
+
+    net = random_network([5, 50, 50, 50, 5], seed=0)
+    box = reach.Box(torch.full((5,), -1.0, dtype=torch.float64), torch.full((5,), 1.0, dtype=torch.float64))
+    prop = LinearProperty([(torch.eye(5, dtype=torch.float64)[:1], torch.zeros(1, dtype=torch.float64))])
+    fal = _Falsifier(net, prop, box, 64, torch.Generator().manual_seed(0))
+    # the attack: 12,201 samples (2^26 multiply-adds / 5,500 weights) + 3 x 100 steps x 1 polytope
+    # x 8 points = 14,601 forward passes; a bounded box counts 150 (the hidden neurons)
+    assert not fal.targeted_due(1) and not fal.targeted_due(97)
+    assert fal.targeted_due(98)
+    fal.targeted()
+    assert not fal.targeted_due(10**9)  # once
+
+
+@pytest.mark.parametrize("split", ["smear", "relu"])
+def test_a_counterexample_of_the_targeted_attack_marks_the_leaf_holding_it(monkeypatch, split):
+    """With the round's search switched off only the targeted attack can refute, in a later round
+    than the first: the verdict comes with a valid counterexample and, for input splitting,
+    exactly one violated leaf, which holds it, the leaves still tiling the box."""
+    from reach.bab import _Falsifier
+
+    monkeypatch.setattr(_Falsifier, "search", lambda self, lo, hi: None)
+    net, box = random_net([3, 10, 10, 2], 2), random_box(3, 2)
+    lo, hi = sampled_range(net, box)
+    target = reach.Box(lo + 0.05 * (hi - lo), hi)  # violated: y_0 reaches below lo + 5%
+    r = reach.check(net, box, target, "deeppoly", split=split, max_leaves=10_000)
+    assert r.verdict == "violated", r.stats
+    assert_valid_counterexample(net, box, LinearProperty.outside_box(target), r)
+    if split == "smear":  # (ReLU splitting refutes it in its first round, by the bound's own minimisers)
+        assert r.stats["rounds"] > 1 and r.leaf_verdicts.count("violated") == 1
+        i = r.leaf_verdicts.index("violated")
+        assert bool(reach.Box(r.leaves.lower[i], r.leaves.upper[i]).contains(r.counterexample))
+        assert_partition(r.leaves, box)
