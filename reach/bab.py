@@ -347,7 +347,9 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
     splitting with deeppoly): each leaf's hidden-layer bounds start from its parent's (sound,
     the leaf being part of the parent), so the neurons its parent proved stable are not
     back-substituted again (DeepPoly's `known`); kept beside the open leaves in float32, rounded
-    outward, which the default `max_frontier` counts."""
+    outward, which the default `max_frontier` counts. `dtype=torch.float32` (a domain option)
+    bounds in float32 (sound, as every domain's float32 mode); float64 by default (on ACAS Xu
+    4_2 / prop 2 float32 was 12% faster for 4% more leaves)."""
     t0 = time.perf_counter()
     if not isinstance(network, Network):
         raise TypeError(f"check: network must be a reach.Network, got {type(network).__name__}")
