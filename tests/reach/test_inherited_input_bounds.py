@@ -8,7 +8,6 @@ import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
-import reach
 from reach import Box
 from reach.domains.deeppoly import DeepPoly
 from reach.network import Affine, Network
@@ -95,12 +94,8 @@ def test_known_bounds_change_no_relaxation_and_the_output_only_by_rounding_terms
 
 @pytest.mark.parametrize("seed", range(4))
 def test_check_gives_the_same_verdicts_with_inherited_bounds(seed):
-    from tests.reach.test_row_combination import _close_call, _y0_is_maximal
+    from tests.reach.test_row_combination import with_and_without
 
-    net, box = _close_call(seed)
-    prop = _y0_is_maximal(5)
-    on = reach.check(net, box, prop, split="smear", max_leaves=100_000)
-    off = reach.check(net, box, prop, split="smear", max_leaves=100_000, inherit_bounds=False)
-    assert on.verdict == off.verdict, (on.verdict, off.verdict)
+    on, off = with_and_without(seed, inherit_bounds=False)
     if on.verdict == "holds":
         assert on.stats["leaves"] <= 1.05 * off.stats["leaves"], (on.stats["leaves"], off.stats["leaves"])

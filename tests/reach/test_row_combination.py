@@ -89,13 +89,20 @@ def _close_call(seed: int):
     return reach.Network(body + [reach.Affine(last.W, b, last.relu)]), box
 
 
-@pytest.mark.parametrize("seed", range(5))
-def test_check_gives_the_same_verdicts_with_fewer_leaves(seed):
+def with_and_without(seed: int, **off):
+    """`check` on the close call of `seed` (y_0 maximal on 5 outputs, input splitting) as shipped
+    and with the options `off` (e.g. combine_rows=False): the two results, verdicts compared."""
     net, box = _close_call(seed)
     prop = _y0_is_maximal(5)
     with_ = reach.check(net, box, prop, split="smear", max_leaves=100_000)
-    without = reach.check(net, box, prop, split="smear", max_leaves=100_000, combine_rows=False)
+    without = reach.check(net, box, prop, split="smear", max_leaves=100_000, **off)
     assert with_.verdict == without.verdict, (with_.verdict, without.verdict)
+    return with_, without
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_check_gives_the_same_verdicts_with_fewer_leaves(seed):
+    with_, without = with_and_without(seed, combine_rows=False)
     if with_.verdict == "holds":  # seeds 0, 1, 3 (2 and 4: the attack finds what sampling missed)
         assert with_.stats["leaves"] <= without.stats["leaves"]
     if seed == 3:  # measured: 58 against 81 leaves; the combination must be doing the proving
