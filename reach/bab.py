@@ -40,7 +40,7 @@ from .domains import get_domain
 from .network import Network
 from .property import LinearProperty
 from .domains.deeppoly import DeepPoly
-from .relu_bab import check_relu, hidden_widths, per_layer, relu_batch_size
+from .relu_bab import check_relu, flat_hidden, hidden_widths, per_layer, relu_batch_size
 
 __all__ = ["check", "CheckResult", "split_by_ratio", "RatioResult", "SPLITS", "CHECK_SPLITS", "AUTO_INPUT_DIMS",
            "RATIO_DENOMINATORS"]
@@ -249,8 +249,7 @@ class _Falsifier:
             return False
         t = self.TARGETED
         cost = self._targeted_samples(t["sample_flops"]) + 3 * t["steps"] * len(self.prop.A) * t["restarts"]
-        H = sum(layer.W.shape[0] for layer in self.net.layers[:-1])
-        return boxes_bounded * max(1, H) >= cost
+        return boxes_bounded * max(1, sum(hidden_widths(self.net))) >= cost
 
     def targeted(self, steps: int = TARGETED["steps"], restarts: int = TARGETED["restarts"],
                  sample_flops: int = TARGETED["sample_flops"]):
@@ -423,7 +422,7 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
             known = [None if l is None else (l, u) for l, u in zip(per_layer(open_k[0][:batch_size], spec),
                                                                   per_layer(open_k[1][:batch_size], spec))]
             open_k = (open_k[0][batch_size:], open_k[1][batch_size:])
-        res = dom.run(spec, Box(lo, hi, _check=False), known=known) if inherit else dom.run(spec, Box(lo, hi, _check=False))
+        res = dom.run(spec, Box(lo, hi, _check=False), **({"known": known} if inherit else {}))
         stats["domain_calls"] += 1
         stats["domain_boxes"] += lo.shape[0]
         proved = prop.proved_by(res.output.lower)
@@ -491,9 +490,7 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
                 stats["splits"] += room
                 rest_lo, rest_hi = torch.cat([rest_lo, kid_lo]), torch.cat([rest_hi, kid_hi])
                 if inherit:  # both children (left halves first, as _halve) start from this leaf's bounds
-                    relu = [b for b, layer in zip(r_sub.layer_bounds, spec.layers) if layer.relu]
-                    flat = Box(torch.cat([b[0] for b in relu], dim=1), torch.cat([b[1] for b in relu], dim=1),
-                               _check=False).to(torch.float32)  # rounded outward: half the memory
+                    flat = Box(*flat_hidden(r_sub.layer_bounds, spec), _check=False).to(torch.float32)  # outward, half the memory
                     k_lo, k_hi = flat.lower, flat.upper
                     if open_k is None:
                         open_k = (k_lo[:0], k_hi[:0])

@@ -91,6 +91,13 @@ def per_layer(flat: torch.Tensor, network: Network, dim: int = 1) -> list:
     return out
 
 
+def flat_hidden(layer_bounds: list, network: Network) -> tuple[torch.Tensor, torch.Tensor]:
+    """The inverse of `per_layer` for layer bounds: the ReLU layers' (lower, upper) side by side,
+    each (B, H)."""
+    relu = [b for b, layer in zip(layer_bounds, network.layers) if layer.relu]
+    return torch.cat([b[0] for b in relu], dim=1), torch.cat([b[1] for b in relu], dim=1)
+
+
 def unstable_counts(bounds: list, network: Network) -> list[int]:
     """Unstable neurons (l < 0 < u) per ReLU layer, from per-layer (lower, upper) bounds."""
     return [int(((b[0] < 0) & (b[1] > 0)).sum()) for b, layer in zip(bounds, network.layers) if layer.relu]
@@ -114,9 +121,8 @@ def _bound(dom: DeepPoly, spec: Network, input_box: Box, phases: torch.Tensor, k
     B = phases.shape[0]
     box = Box(input_box.lower.expand(B, -1), input_box.upper.expand(B, -1), _check=False)
     res = dom.run(spec, box, given=_merge(split_given(spec, phases, dom.dtype), known), branching_scores=True)
+    lo, hi = flat_hidden(res.layer_bounds, spec)
     idx = [k for k, layer in enumerate(spec.layers) if layer.relu]
-    lo = torch.cat([res.layer_bounds[k][0] for k in idx], dim=1)
-    hi = torch.cat([res.layer_bounds[k][1] for k in idx], dim=1)
     score = torch.cat([res.extra["branching_scores"][k] for k in idx], dim=1)
     return res, lo, hi, score
 
