@@ -202,6 +202,8 @@ class RunConfig:
     eval_episodes: int = 5
     checkpoint_every: int = 50_000
     goal_sequence_episodes: int = 5   # evaluation episodes whose Commander goals are saved
+    eval_variants: str = ""           # more evaluations beside each one, with other Commander decision rules:
+                                      # "NAME: KEY=VALUE, ...; NAME: ..." (keys: EVAL_VARIANT_KEYS; ours)
     l: int = 10                       # the Tutor's (HIRO high level's) action period
     device: str = "cpu"
     threads: int = 1                  # torch threads: 1 is fastest for these small nets on a shared CPU
@@ -384,6 +386,7 @@ RULES: dict[type, dict[str, Rule]] = {
         "seed": Number(0, 2**32 - 1, whole=True),  # numpy and gymnasium take seeds >= 0
         "start_steps": COUNT0, "eval_every": COUNT, "eval_episodes": COUNT, "checkpoint_every": COUNT,
         "goal_sequence_episodes": COUNT0, "l": COUNT,
+        "eval_variants": Matches(r"[^\n]*", "NAME: KEY=VALUE, ...; NAME: ... (Commander decision rules)"),
         "device": Matches(r"cpu|cuda(:\d+)?", "cpu, cuda or cuda:N"), "threads": COUNT, "flush_denormal": FLAG,
     },
 }
@@ -446,6 +449,47 @@ def read_value(key: str, value: Any) -> Any:
     if not rule.ok(value):
         raise _not_allowed(key, value, rule)
     return value
+
+
+# What an evaluation variant (`run.eval_variants`) may set: the Commander's decision rules, which
+# change which target its greedy choice picks from what it has learned, and nothing it learns.
+EVAL_VARIANT_KEYS = ("commander.in_goal_box", "commander.revisit", "commander.untried", "commander.restrict_greedy",
+                     "commander.self_target", "commander.goal_box_target", "commander.unoccupied_targets",
+                     "commander.avoid_no_reach")
+_VARIANT_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
+
+
+def parse_eval_variants(text: str) -> dict[str, dict[str, Any]]:
+    """`run.eval_variants` read: "stay: commander.in_goal_box=stay; avoid: commander.revisit=avoid"
+    -> {"stay": {"commander.in_goal_box": "stay"}, "avoid": {...}}, each value read and checked as
+    `--set` would. ConfigError naming the variant and what is wrong: a name that is no identifier or
+    repeats, a key outside EVAL_VARIANT_KEYS, a value its rule refuses."""
+    where = "config key 'run.eval_variants'"
+    out: dict[str, dict[str, Any]] = {}
+    for part in filter(None, (p.strip() for p in text.split(";"))):
+        name, colon, body = part.partition(":")
+        name = name.strip()
+        if not colon or not _VARIANT_NAME.fullmatch(name):
+            raise ConfigError(f"{where}: {part!r} is not NAME: KEY=VALUE, ... (NAME a letter, then letters, "
+                              "digits or _)")
+        if name in out:
+            raise ConfigError(f"{where}: the variant {name!r} is named twice")
+        over = {}
+        for kv in filter(None, (x.strip() for x in body.split(","))):
+            key, eq, value = (x.strip() for x in kv.partition("="))
+            if not eq:
+                raise ConfigError(f"{where}: variant {name!r}: {kv!r} is not KEY=VALUE")
+            if key not in EVAL_VARIANT_KEYS:
+                raise ConfigError(f"{where}: variant {name!r}: {key!r} is not a decision rule an evaluation may "
+                                  f"change; allowed: {', '.join(EVAL_VARIANT_KEYS)}")
+            try:
+                over[key] = read_value(key, value)
+            except ConfigError as e:
+                raise ConfigError(f"{where}: variant {name!r}: {e}") from None
+        if not over:
+            raise ConfigError(f"{where}: variant {name!r} sets nothing")
+        out[name] = over
+    return out
 
 
 @dataclass
@@ -520,6 +564,8 @@ class Config:
                 parse_cuts(self.commander.initial_cuts, envs.oracle(self.run.env_id))
             except PartitionError as e:
                 raise ConfigError(f"config key 'commander.initial_cuts': {str(e).removeprefix('initial cuts: ')}") from None
+        if self.run.eval_variants.strip():
+            parse_eval_variants(self.run.eval_variants)
         return self
 
     def sources(self) -> dict[str, str]:

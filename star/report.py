@@ -31,7 +31,7 @@ from reach.files import json_loads
 from .algos import ALGOS
 from .run import LOCK, RunDir, RunDirError, atomic_write_text
 
-__all__ = ["LATE_FRACTION", "late_success", "summarize", "find_runs", "group", "markdown", "write_report",
+__all__ = ["LATE_FRACTION", "late_success", "late_collapse", "summarize", "find_runs", "group", "markdown", "write_report",
            "folder_kind", "check_folder", "REPORT_FILES", "SWEEP_FILE", "MARK", "SWEEP_MARK"]
 
 LATE_FRACTION = 0.4
@@ -59,25 +59,45 @@ def _number(x):
     return int(x) if float(x).is_integer() else x
 
 
+def _middle_and_last20(success: list[float]) -> tuple[float, float]:
+    """The mean success over the middle 20% of the evaluations (at least the middle one) and over
+    the last 20% (at least the last one); NaN for a run with no evaluation."""
+    n = len(success)
+    mid = success[int(0.4 * n):int(0.6 * n)] or success[n // 2:n // 2 + 1]
+    return _mean(mid), (_mean(success[n - max(1, round(0.2 * n)):]) if n else float("nan"))
+
+
+def late_collapse(success: list[float]) -> bool:
+    """A late collapse: the last 20% of the evaluations below the middle 20%."""
+    mid, last20 = _middle_and_last20(success)
+    return bool(success) and last20 < mid
+
+
 def summarize(run: RunDir) -> dict:
     """One run's numbers from its config.json and log.csv (RunDirError if unreadable): its
     success at every evaluation, the late success, the middle 20% and last 20% of evaluations (a
-    "late collapse" is the last 20% below the middle 20%), and the refinement counters of its
-    last evaluation."""
+    "late collapse" is the last 20% below the middle 20%), the refinement counters of its
+    last evaluation, and (with run.eval_variants) each variant's success and late success."""
     cfg = run.read_config()
     rows = run.read_log() if (run / "log.csv").exists() else []
     succ = [r["success"] for r in rows]
     n = len(succ)
-    mid = succ[int(0.4 * n):int(0.6 * n)] or succ[n // 2:n // 2 + 1]
-    last20 = _mean(succ[n - max(1, round(0.2 * n)):]) if n else float("nan")
+    mid, last20 = _middle_and_last20(succ)
     last = rows[-1] if rows else {}
     step = int(last.get("step", 0))
+    # run.eval_variants: each variant's success at the same evaluations (log columns success_NAME)
+    names = [k.removeprefix("success_") for k in (rows[0] if rows else {}) if k.startswith("success_")]
+    variants = {}
+    for nm in names:
+        vs = [r[f"success_{nm}"] for r in rows]
+        variants[nm] = {"success": vs, "late": late_success(vs), "collapse": late_collapse(vs)}
     return {"run": str(run.path), "name": run.path.name, "env": cfg.run.env_id, "algo": cfg.run.algo,
             "seed": cfg.run.seed, "budget": cfg.run.steps, "steps": step, "complete": step >= cfg.run.steps,
             "evaluations": n, "eval_steps": [int(r["step"]) for r in rows], "success": succ,
-            "late": late_success(succ), "middle20": _mean(mid), "last20": last20,
-            "collapse": bool(n) and last20 < _mean(mid), "last_success": succ[-1] if succ else float("nan"),
-            **{k: _number(last.get(k)) for k in ("boxes", "analysed_pairs", "splits", "wall_s")}}
+            "late": late_success(succ), "middle20": mid, "last20": last20,
+            "collapse": late_collapse(succ), "last_success": succ[-1] if succ else float("nan"),
+            **{k: _number(last.get(k)) for k in ("boxes", "analysed_pairs", "splits", "wall_s")},
+            **({"variants": variants} if variants else {})}
 
 
 def find_runs(root) -> list[RunDir]:

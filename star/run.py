@@ -5,7 +5,8 @@
     RUN/forward_model.pt     F_k as a reach.Network file: (psi, G lower, G upper) (3d) -> psi after k (d)
     RUN/goal_sequences.json  {"episodes": [{"goals", "starts", "final_state_psi", "task_goal", "success"}]}:
                              per Commander decision its target ("goals") and the box holding
-                             psi(s) when it was chosen ("starts"), of the latest evaluation
+                             psi(s) when it was chosen ("starts"), of the latest evaluation; with
+                             run.eval_variants also {"variants": {name: [episodes as above]}}
     RUN/qtable.npy           the Commander's Q[start, goal box, target] (goal axis of size 1 if
                              the Commander is not goal-conditioned)
     RUN/visits.npy           how often the Commander targeted each box (Figure 3's colours)
@@ -326,9 +327,11 @@ class RunDir:
         except Exception as e:  # a truncated or foreign file
             raise RunDirError(f"{p}: unreadable checkpoint ({type(e).__name__})") from None
 
-    def save_artifacts(self, agent, goal_sequences: list[dict], step: int) -> None:
+    def save_artifacts(self, agent, goal_sequences: list[dict], step: int, variants: dict | None = None) -> None:
         """The files `verify` audits (those that exist for this algorithm), and for an agent with
-        a partition a copy of the three audited files in snapshots/step_{step:09d}/."""
+        a partition a copy of the three audited files in snapshots/step_{step:09d}/. `variants`:
+        {name: goal sequences} of the evaluation variants (run.eval_variants), kept in
+        goal_sequences.json beside "episodes" (which is what `verify` audits)."""
         commander = getattr(agent, "use_commander", False)
         if commander:
             agent.partition.save(self / "partition.json")
@@ -341,7 +344,8 @@ class RunDir:
             buf = io.BytesIO()
             np.save(buf, visits)
             atomic_write_bytes(self / "visits.npy", buf.getvalue())
-        atomic_write_text(self / "goal_sequences.json", json.dumps({"episodes": goal_sequences}))
+        seqs = {"episodes": goal_sequences, **({"variants": variants} if variants else {})}
+        atomic_write_text(self / "goal_sequences.json", json.dumps(seqs))
         if commander:
             atomic_write_text(self / "refinements.json", json.dumps({"events": agent.refine_events}, default=int))
         if commander:

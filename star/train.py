@@ -18,7 +18,7 @@ import torch
 
 import envs  # noqa: F401  (registers the environments)
 from .algos import make_agent
-from .config import Config, ConfigError
+from .config import Config, ConfigError, parse_eval_variants
 from .progress import Progress
 from .run import RunDir, RunDirError
 
@@ -163,6 +163,12 @@ class Trainer:
         self.env = gym.make(cfg.run.env_id)
         self.eval_env = gym.make(cfg.run.env_id, goal_mode="eval")
         self.agent = make_agent(cfg.run.algo, cfg, self.env)
+        # run.eval_variants: {name: the config its evaluations act under}; evaluation uses no RNG
+        # and learns nothing, so the variants leave training exactly as it is without them
+        self.variants = {name: cfg.override(over) for name, over in parse_eval_variants(cfg.run.eval_variants).items()}
+        if self.variants and not getattr(self.agent, "use_commander", False):
+            raise ConfigError(f"config key 'run.eval_variants': {cfg.run.algo} has no Commander, and a variant "
+                              "changes only the Commander's decision rules")
         self.step = self.episode = 0
         self.next_eval, self.next_ckpt = cfg.run.eval_every, cfg.run.checkpoint_every
         self.rows: list[dict] = []
@@ -308,9 +314,15 @@ class Trainer:
                "boxes": agent.partition_size(), "epsilon": getattr(getattr(agent, "commander", None), "epsilon", float("nan")),
                "refine_s": tm["refine"], "forward_model_s": tm["forward_model"], "commander_s": tm["commander"],
                "eval_s": time.perf_counter() - t0, **self.refined}
+        variant_seqs = {}
+        for name, vcfg in self.variants.items():  # the same episodes (seeds), other decision rules
+            with agent.decision_rules(vcfg):
+                vs, vd, variant_seqs[name] = evaluate(agent, self.eval_env, cfg.run.eval_episodes,
+                                                      seed=10_000 + cfg.run.seed, record=cfg.run.goal_sequence_episodes)
+            row[f"success_{name}"], row[f"eval_distance_{name}"] = vs, vd
         self.rows.append(row)
         self.run.write_log(self.rows)
-        self.run.save_artifacts(agent, seqs, self.step)
+        self.run.save_artifacts(agent, seqs, self.step, variant_seqs)
         if self.tb is not None:
             for k, v in row.items():
                 if k != "step":

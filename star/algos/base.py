@@ -18,6 +18,7 @@ agent (LESSON) plugs in by implementing the same five methods (`Agent` below).
 from __future__ import annotations
 
 import time
+from contextlib import contextmanager
 from typing import Protocol
 
 import numpy as np
@@ -261,6 +262,18 @@ class HierarchicalAgent:
                 "parts": r.verdicts, "children": r.children, "support": r.support, "note": r.note,
                 "boxes": len(p)})
         return {"ready": len(ready), "stable": len(stable), "analysed": len(results), "splits": n_split}
+
+    @contextmanager
+    def decision_rules(self, cfg: Config):
+        """Act under `cfg`'s Commander decision rules (an evaluation variant, `run.eval_variants`:
+        config.EVAL_VARIANT_KEYS), then return to the agent's own. What was learned is shared:
+        the Q-table, the partition, the analysis' verdicts and every network."""
+        own = self.cfg, self.commander.cfg
+        self.cfg, self.commander.cfg = cfg, cfg.commander
+        try:
+            yield self
+        finally:
+            self.cfg, self.commander.cfg = own
 
     # ----------------------------------------------------------------------------- state
     def partition_size(self) -> int:

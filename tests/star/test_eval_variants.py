@@ -1,0 +1,103 @@
+"""Evaluation variants (`run.eval_variants`): more evaluations beside each one, under other Commander
+decision rules, on the same agent and episodes, leaving training exactly as it is."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from star.config import Config, ConfigError, parse_eval_variants
+from star.report import late_collapse, summarize
+from star.run import RunDir
+from star.train import Trainer
+from verify.run import load_goal_sequences, load_partition
+
+from test_train import _cfg
+
+VARIANTS = "stay: commander.in_goal_box=stay; avoid: commander.revisit=avoid, commander.untried=skip_eval"
+
+
+def test_variants_are_read_with_each_keys_rule():
+    got = parse_eval_variants(VARIANTS)
+    assert got == {"stay": {"commander.in_goal_box": "stay"},
+                   "avoid": {"commander.revisit": "avoid", "commander.untried": "skip_eval"}}
+    assert parse_eval_variants(" ; ") == {}
+    assert parse_eval_variants("strict: commander.restrict_greedy=false") == {
+        "strict": {"commander.restrict_greedy": False}}
+
+
+@pytest.mark.parametrize("text, says", [
+    ("stay commander.in_goal_box=stay", "is not NAME: KEY=VALUE"),
+    ("1st: commander.in_goal_box=stay", "is not NAME: KEY=VALUE"),
+    ("a: commander.in_goal_box=stay; a: commander.revisit=back", "named twice"),
+    ("a: commander.lr=0.5", "'commander.lr' is not a decision rule"),
+    ("a: run.seed=3", "'run.seed' is not a decision rule"),
+    ("a: commander.in_goal_box=maybe", "'maybe' is not allowed"),
+    ("a: commander.in_goal_box", "is not KEY=VALUE"),
+    ("a: ", "sets nothing"),
+])
+def test_bad_variants_are_refused_when_the_config_is_built(text, says):
+    with pytest.raises(ConfigError, match="run.eval_variants") as e:
+        Config.for_env("PointMaze-v0").override({"run.eval_variants": text})
+    assert says in str(e.value)
+
+
+def test_an_algorithm_without_a_commander_refuses_variants(tmp_path):
+    with pytest.raises(ConfigError, match="hiro has no Commander"):
+        Trainer(_cfg("hiro", **{"run.eval_variants": VARIANTS}), tmp_path / "run", progress=False, tensorboard=False)
+    assert not (tmp_path / "run").exists()
+
+
+def test_decision_rules_switch_the_greedy_choice_and_come_back(tmp_path):
+    tr = Trainer(_cfg(), tmp_path / "run", progress=False, tensorboard=False)
+    agent, stay = tr.agent, tr.cfg.override({"commander.in_goal_box": "stay"})
+    c, g = agent.commander, 1
+    other = next(b for b in range(c.n) if b != g)
+    c.known[:] = 0
+    c.q[g, c._g(g), :] = -5.0
+    c.q[g, c._g(g), other] = -1.0   # with the paper's rule the goal's box is left for `other`
+    assert c.greedy(g, g) == other
+    with agent.decision_rules(stay):
+        assert c.greedy(g, g) == g and agent.cfg.commander.in_goal_box == "stay"
+    assert c.greedy(g, g) == other and agent.cfg is tr.cfg and c.cfg is tr.cfg.commander
+    with pytest.raises(RuntimeError), agent.decision_rules(stay):
+        raise RuntimeError("inside")
+    assert c.cfg.in_goal_box == "choose"
+
+
+def test_variants_leave_training_exactly_as_without_them(tmp_path):
+    """Same seed with and without two variants: every column of the log the plain run writes and
+    the final agent are the same (evaluation uses no RNG of the agent and learns nothing); the
+    variants' columns and goal sequences are there, and `verify` still reads the run's files."""
+    plain = Trainer(_cfg(steps=1500), tmp_path / "plain", progress=False, tensorboard=False).learn()
+    var = Trainer(_cfg(steps=1500, **{"run.eval_variants": VARIANTS}), tmp_path / "var", progress=False,
+                  tensorboard=False).learn()
+    assert len(plain.rows) == len(var.rows) == 3
+    for a, b in zip(plain.rows, var.rows):
+        for k, v in a.items():
+            if k.endswith("_s"):  # seconds
+                continue
+            assert b[k] == v or (v != v and b[k] != b[k]), (k, v, b[k])
+        for name in ("stay", "avoid"):
+            assert 0.0 <= b[f"success_{name}"] <= 1.0 and np.isfinite(b[f"eval_distance_{name}"])
+    np.testing.assert_array_equal(plain.agent.commander.q, var.agent.commander.q)
+    for p, q in zip(plain.agent.controller.td3.state_dict()["actor"].values(),
+                    var.agent.controller.td3.state_dict()["actor"].values()):
+        assert torch.equal(torch.as_tensor(p), torch.as_tensor(q))
+    seqs = json.loads((tmp_path / "var" / "goal_sequences.json").read_text())
+    assert set(seqs["variants"]) == {"stay", "avoid"} and len(seqs["variants"]["stay"]) == 1
+    assert "variants" not in json.loads((tmp_path / "plain" / "goal_sequences.json").read_text())
+    part = load_partition(tmp_path / "var" / "partition.json")
+    assert len(load_goal_sequences(tmp_path / "var" / "goal_sequences.json", part)) == 1
+    header = (tmp_path / "var" / "log.csv").read_text().splitlines()[0].split(",")
+    assert {"success_stay", "eval_distance_stay", "success_avoid", "eval_distance_avoid"} <= set(header)
+    summary = summarize(RunDir(tmp_path / "var"))
+    assert set(summary["variants"]) == {"stay", "avoid"}
+    assert summary["variants"]["stay"]["success"] == [r["success_stay"] for r in var.rows]
+    assert "variants" not in summarize(RunDir(tmp_path / "plain"))
+
+
+def test_a_late_collapse_is_the_last_fifth_below_the_middle_fifth():
+    assert late_collapse([0, 0, 1, 1, 1, 1, 0, 0, 0, 0])
+    assert not late_collapse([0, 0, 1, 1, 1, 1, 0, 0, 1, 1])
+    assert not late_collapse([])
