@@ -25,13 +25,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import subprocess
 import sys
 from collections import defaultdict
 from pathlib import Path
 
-from star.report import find_runs, group, group_table, late_collapse, late_success, summarize
+from star.report import find_runs, group, group_table, summarize, variant_groups, variant_table
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGETS = {"PointMaze-v0": 0.9, "PointFall-v0": 0.8, "PointMazeCam-v0": 0.7}
@@ -51,36 +50,6 @@ def audit(run: str, domain: str) -> dict | None:
         return None
     snaps = json.loads(js.read_text())["snapshots"]
     return snaps[-1] if snaps else None
-
-
-def variant_table(runs: list[dict]) -> list[dict]:
-    """Runs made with run.eval_variants: per env x algo, the late success per seed and mean +- std
-    of the run's own evaluation and of each variant's (the same runs and episodes, other decision
-    rules), printed as a table; the rows, for the JSON."""
-    out = []
-    cells = defaultdict(list)
-    for r in runs:
-        if r.get("variants"):
-            cells[(r["env"], r["algo"])].append(r)
-    if not cells:
-        return out
-    print("\nEvaluation variants (the same runs, each evaluation repeated under other Commander decision rules):\n")
-    print("| env | algo | evaluation | late success per seed | mean +- std | late collapses |")
-    print("|---|---|---|---|---|---|")
-    for (env, algo), rs in cells.items():
-        rs = sorted(rs, key=lambda r: r["seed"])
-        for name in ["(own)"] + sorted({n for r in rs for n in r["variants"]}):
-            succ = [r["success"] if name == "(own)" else r["variants"].get(name, {}).get("success") for r in rs]
-            have = [(r["seed"], s) for r, s in zip(rs, succ) if s]
-            lates = [late_success(s) for _, s in have]
-            coll = sum(late_collapse(s) for _, s in have)
-            m = statistics.mean(lates)
-            sd = statistics.stdev(lates) if len(lates) > 1 else 0.0
-            print(f"| {env} | {algo.upper()} | {name} | {' '.join(f'{x:.2f}' for x in lates)} | {m:.2f} +- {sd:.2f} | "
-                  f"{coll} of {len(lates)} |")
-            out.append({"env": env, "algo": algo, "evaluation": name, "seeds": [s for s, _ in have], "late": lates,
-                        "mean": m, "std": sd, "late_collapses": coll})
-    return out
 
 
 def main(argv=None) -> int:
@@ -157,7 +126,10 @@ def main(argv=None) -> int:
               f"{'ahead of' if is_ahead else 'not ahead of'} every baseline"
               + (f" (best baseline {verdicts[env]['best_baseline'][0].upper()} {verdicts[env]['best_baseline'][1]:.2f})" if base else ""))
     print(f"- STAR ahead of every baseline on {ahead} of {len(verdicts)} tasks (target: at least 2)")
-    variants = variant_table(runs)
+    variants = variant_groups(runs)
+    if variants:
+        print("\nEvaluation variants (the same runs, each evaluation repeated under other Commander decision rules):\n")
+        print(variant_table(variants))
     out = ROOT / "benchmarks" / "results" / f"star_comparison{a.tag}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"roots": a.roots, "runs": runs, "star": verdicts,

@@ -31,7 +31,7 @@ from reach.files import json_loads
 from .algos import ALGOS
 from .run import LOCK, RunDir, RunDirError, atomic_write_text
 
-__all__ = ["LATE_FRACTION", "late_success", "late_collapse", "summarize", "find_runs", "group", "markdown", "write_report",
+__all__ = ["LATE_FRACTION", "late_success", "late_collapse", "summarize", "variant_groups", "variant_table", "find_runs", "group", "markdown", "write_report",
            "folder_kind", "check_folder", "REPORT_FILES", "SWEEP_FILE", "MARK", "SWEEP_MARK"]
 
 LATE_FRACTION = 0.4
@@ -140,6 +140,42 @@ def group_table(groups: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def variant_groups(summaries: list[dict]) -> list[dict]:
+    """For runs made with run.eval_variants: per env x algorithm x evaluation ("own": the run's
+    evaluation, then each variant by name), over the complete runs, what `group` gives: the seeds,
+    their late success, mean, std and late collapses. The same runs and episodes, other decision
+    rules: a paired comparison, seed for seed. [] when no run has variants."""
+    rows = []
+    for s in summaries:
+        if not s["complete"] or not s.get("variants"):
+            continue
+        rows.append({**s, "algo": (s["algo"], "own")})
+        rows += [{**s, "algo": (s["algo"], name), "late": v["late"], "collapse": v["collapse"]}
+                 for name, v in s["variants"].items()]
+    groups = defaultdict(list)
+    for r in rows:
+        groups[(r["env"], *r["algo"])].append(r)
+    out = []
+    for (env, algo, ev), rs in sorted(groups.items(), key=lambda kv: (*_order({**kv[1][0], "algo": kv[0][1]}),
+                                                                      kv[0][2] != "own", kv[0][2])):
+        rs = sorted(rs, key=lambda r: r["seed"])
+        lates = [r["late"] for r in rs]
+        out.append({"env": env, "algo": algo, "evaluation": ev, "seeds": [r["seed"] for r in rs], "late": lates,
+                    "mean": _mean(lates), "std": statistics.stdev(lates) if len(lates) > 1 else 0.0,
+                    "collapses": sum(r["collapse"] for r in rs), "runs": len(rs)})
+    return out
+
+
+def variant_table(groups: list[dict]) -> str:
+    lines = ["| env | algo | evaluation | seeds | late success per seed | mean +- std | late collapses |",
+             "|---|---|---|---|---|---|---|"]
+    for g in groups:
+        lines.append(f"| {g['env']} | {g['algo'].upper()} | {g['evaluation']} | {','.join(map(str, g['seeds']))} | "
+                     f"{' '.join(f'{x:.2f}' for x in g['late'])} | {g['mean']:.2f} +- {g['std']:.2f} | "
+                     f"{g['collapses']} of {g['runs']} |")
+    return "\n".join(lines)
+
+
 def _cell(x) -> str:
     return "-" if x is None else str(x)
 
@@ -158,6 +194,10 @@ def markdown(summaries: list[dict], failed: dict[str, str] | None = None) -> str
     """The report as markdown: the table per env x algorithm, the table per run, then the runs
     left out (incomplete) and the failed ones (`failed`: run name -> error)."""
     parts = [group_table(group(summaries)), run_table(summaries)]
+    variants = variant_groups(summaries)
+    if variants:
+        parts.append("Evaluation variants (run.eval_variants: the same runs, each evaluation repeated under "
+                     "other Commander decision rules):\n\n" + variant_table(variants))
     left = [f"- {s['name']}: at step {s['steps']} of {s['budget']}" for s in summaries if not s["complete"]]
     if left:
         parts.append("Left out (not complete):\n" + "\n".join(left))
@@ -254,6 +294,7 @@ def write_report(root, failed: dict[str, str] | None = None) -> tuple[str, list[
                   if isinstance(r, dict) and r.get("status") == "failed"}
     text = markdown(summaries, failed)
     data = {MARK: 1, "late_fraction": LATE_FRACTION, "groups": group(summaries), "runs": summaries,
+            **({"variant_groups": vg} if (vg := variant_groups(summaries)) else {}),
             "left_out": [s["name"] for s in summaries if not s["complete"]], "failed": failed}
     atomic_write_text(root / "results.json", json.dumps(_no_nan(data), indent=1, allow_nan=False))
     atomic_write_text(root / "results.md", text)

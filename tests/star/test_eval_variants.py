@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from star.config import Config, ConfigError, parse_eval_variants
-from star.report import late_collapse, summarize
+from star.report import late_collapse, summarize, variant_groups, variant_table
 from star.run import RunDir
 from star.train import Trainer
 from verify.run import load_goal_sequences, load_partition
@@ -95,6 +95,10 @@ def test_variants_leave_training_exactly_as_without_them(tmp_path):
     assert set(summary["variants"]) == {"stay", "avoid"}
     assert summary["variants"]["stay"]["success"] == [r["success_stay"] for r in var.rows]
     assert "variants" not in summarize(RunDir(tmp_path / "plain"))
+    groups = variant_groups([summary, summarize(RunDir(tmp_path / "plain"))])
+    assert [g["evaluation"] for g in groups] == ["own", "avoid", "stay"]
+    assert groups[0]["late"] == [summary["late"]] and groups[2]["late"] == [summary["variants"]["stay"]["late"]]
+    assert "| PointMaze-v0 | STAR | stay | 0 |" in variant_table(groups)
 
 
 def test_a_late_collapse_is_the_last_fifth_below_the_middle_fifth():
