@@ -32,7 +32,8 @@ from .algos import ALGOS
 from .run import LOCK, RunDir, RunDirError, atomic_write_text
 
 __all__ = ["LATE_FRACTION", "late_success", "late_collapse", "summarize", "variant_groups", "variant_table",
-           "find_runs", "group", "markdown", "write_report", "folder_kind", "check_folder", "REPORT_FILES", "SWEEP_FILE", "MARK", "SWEEP_MARK"]
+           "find_runs", "group", "markdown", "write_report", "folder_kind", "check_folder", "REPORT_FILES", "SWEEP_FILE",
+           "MARK", "SWEEP_MARK"]
 
 LATE_FRACTION = 0.4
 MARK, SWEEP_MARK = "star_report", "star_sweep"  # the keys that mark results.json and sweep.json as ours
