@@ -27,6 +27,9 @@ Which targets it may choose from box G_i (`candidates`), in order:
   are <= 0, entries start at 0) is still above staying's (PointFall seed 3: -1.41 after 6 updates
   against -1.45 after 153), and success is measured at the episode's last step. Bootstrap and
   exploration see the same single candidate, so the goal's box is absorbing for the Commander.
+Each of `in_goal_box`, `revisit` and `untried` also takes "X_eval" ("stay_eval", "back_eval", ...):
+the rule X in evaluation only, the paper's in training (`Commander.rule`), so that a rule for the
+greedy policy one evaluates leaves what is learned as without it.
 With `untried="skip"` (ours), the greedy choice passes over targets whose entry was never updated
 from this state, where another was: with rewards <= 0 an untried entry's initial 0 beats every
 real value, so the greedy Commander picks the least tried target, not the best (PointFall seed 2
@@ -52,6 +55,9 @@ import numpy as np
 from .config import CommanderConfig
 
 __all__ = ["Commander", "PastDecisions", "REACH", "NO_REACH", "UNKNOWN"]
+
+# The training value of a decision rule set to "X_eval" (Commander.rule): its field's default.
+_DEFAULTS = {name: getattr(CommanderConfig(), name) for name in ("in_goal_box", "revisit", "untried")}
 
 CODE_FILL = -1000.0  # the reference code's value for new Q entries
 REACH, NO_REACH, UNKNOWN = 1, -1, 0
@@ -82,11 +88,20 @@ class Commander:
         return goal_box if self.cfg.goal_conditioned else 0
 
     # ----------------------------------------------------------------------------- choosing
-    def candidates(self, start: int, goal_box: int, restrict: bool = True, left=()) -> np.ndarray:
+    def rule(self, name: str, evaluating: bool = False) -> str:
+        """The value of decision rule `name` ("in_goal_box", "revisit", "untried") as it acts now: a
+        value "X_eval" is "X" in evaluation (`evaluating`) and the field's default (the paper's
+        rule) in training, where it leaves the bootstrap, exploration and greedy choices alone."""
+        value = getattr(self.cfg, name)
+        if value.endswith("_eval"):
+            return value[: -len("_eval")] if evaluating else _DEFAULTS[name]
+        return value
+
+    def candidates(self, start: int, goal_box: int, restrict: bool = True, left=(), evaluating: bool = False) -> np.ndarray:
         """The targets allowed from `start` (see the module docstring); never empty. `left`: the
         boxes this episode has left, in the order it left them (read with `revisit` "avoid": all,
-        "back": the last)."""
-        if self.cfg.in_goal_box == "stay" and start == goal_box:
+        "back": the last); `evaluating`: the choice is an evaluation's (see `rule`)."""
+        if self.rule("in_goal_box", evaluating) == "stay" and start == goal_box:
             return np.array([goal_box])
         ok = np.ones(self.n, bool)
         if self.cfg.self_target == "goal_box" and start != goal_box and self.n > 1:
@@ -96,9 +111,10 @@ class Commander:
             seen[goal_box] = True
             if (ok & seen).any():
                 ok &= seen
-        if self.cfg.revisit != "allow" and len(left):
+        revisit = self.rule("revisit", evaluating)
+        if revisit != "allow" and len(left):
             fresh = ok.copy()
-            gone = list(left) if self.cfg.revisit == "avoid" else [list(left)[-1]]
+            gone = list(left) if revisit == "avoid" else [list(left)[-1]]
             fresh[[b for b in gone if b not in (start, goal_box)]] = False
             if fresh.any():
                 ok = fresh
@@ -119,8 +135,8 @@ class Commander:
         distance of each box to the task goal), then to the lowest index. With `untried="skip"`
         (or "skip_eval" and `evaluating`), over the candidates whose entry Q-learning has updated,
         where there are any."""
-        cand = self.candidates(start, goal_box, self.cfg.restrict_greedy, left)
-        if self.cfg.untried == "skip" or (self.cfg.untried == "skip_eval" and evaluating):
+        cand = self.candidates(start, goal_box, self.cfg.restrict_greedy, left, evaluating)
+        if self.rule("untried", evaluating) == "skip":
             tried = cand[self.updates[start, self._g(goal_box), cand] > 0]
             cand = tried if len(tried) else cand
         vals = self.q[start, self._g(goal_box), cand]

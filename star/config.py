@@ -95,11 +95,12 @@ class CommanderConfig:
     unoccupied_targets: str = "allow"  # "skip": never target a box no decision began or ended in (ours)
     revisit: str = "allow"            # "avoid": never target a box this episode's trajectory already left
                                       # (the goal's box excepted; Definition 3's condition 2; ours) | "back":
-                                      # never the box it left last
+                                      # never the box it left last | "avoid_eval", "back_eval": so in
+                                      # evaluation only
     self_target: str = "goal_box"     # "goal_box": target the box it is in only when that holds g* (code)
                                       # | "always": any box, its own included
     in_goal_box: str = "choose"       # from the goal's box: "choose" any target (paper) | "stay": the goal's
-                                      # box only (ours)
+                                      # box only (ours) | "stay_eval": so in evaluation only
     untried: str = "value"            # greedy choice: "value": an entry never updated counts with its initial 0
                                       # (paper) | "skip": only updated entries, where any | "skip_eval": so
                                       # in evaluation only (ours)
@@ -354,7 +355,8 @@ RULES: dict[type, dict[str, Rule]] = {
         "epsilon_decay": SOFT, "epsilon_schedule": OneOf(("multiplicative", "linear")),
         "reward": OneOf(("paper", "code")), "goal_conditioned": FLAG, "transfer": OneOf(("paper", "code")),
         "step_size": OneOf(("constant", "visits")), "unoccupied_targets": OneOf(("allow", "skip")),
-        "revisit": OneOf(("allow", "avoid", "back")), "in_goal_box": OneOf(("choose", "stay")),
+        "revisit": OneOf(("allow", "avoid", "back", "avoid_eval", "back_eval")),
+        "in_goal_box": OneOf(("choose", "stay", "stay_eval")),
         "untried": OneOf(("value", "skip", "skip_eval")), "replay": COUNT0, "replay_size": COUNT,
         "restrict_exploration": FLAG, "restrict_greedy": FLAG, "avoid_no_reach": FLAG,
         "self_target": OneOf(("goal_box", "always")), "goal_box_target": OneOf(("goal", "centre")),

@@ -215,6 +215,39 @@ def test_in_goal_box_stay_keeps_the_goal_box_as_the_only_target():
         assert list(c.candidates(0, goal_box=3)) == [1, 2, 3]
 
 
+def test_eval_rules_act_in_evaluation_only():
+    # "stay_eval" and "back_eval": the rule in evaluation (select with explore=False), the paper's
+    # in training: the greedy and random training choices and the bootstrap as with the default.
+    stay = Commander(4, CommanderConfig(goal_conditioned=False, in_goal_box="stay_eval", epsilon_start=0.0))
+    stay.q[3, 0] = [-9.0, -1.41, -9.0, -1.45]
+    assert stay.select(3, 3, explore=False) == 3 and stay.select(3, 3, explore=True) == 1
+    assert stay.rule("in_goal_box") == "choose" and stay.rule("in_goal_box", evaluating=True) == "stay"
+    stay.q[0, 0] = -5.0
+    stay.update(0, 3, 2, reward=0.0, next_start=3, done=False)    # bootstrap over every target (choose)
+    assert stay.q[0, 0, 2] == pytest.approx(0.01 * (0.99 * -1.41 + 5.0) - 5.0)
+    back = Commander(4, CommanderConfig(goal_conditioned=False, revisit="back_eval", epsilon_start=0.0))
+    back.q[1, 0] = [-1.0, -9.0, -2.0, -5.0]
+    assert back.select(1, 3, explore=True, left=[0]) == 0 and back.select(1, 3, explore=False, left=[0]) == 2
+    assert list(back.candidates(1, 3, left=[0])) == [0, 2, 3]
+    assert list(back.candidates(1, 3, left=[0], evaluating=True)) == [2, 3]
+
+
+def test_an_eval_rule_evaluates_as_the_variant_of_the_default_run(tmp_path):
+    """A run with commander.in_goal_box=stay_eval trains as the default run does, and its
+    evaluation is the default run's `stay` variant (run.eval_variants), evaluation for evaluation."""
+    from star.train import Trainer
+    from test_train import _cfg
+
+    base = Trainer(_cfg(steps=1500, **{"run.eval_variants": "stay: commander.in_goal_box=stay"}), tmp_path / "base",
+                   progress=False, tensorboard=False).learn()
+    ev = Trainer(_cfg(steps=1500, **{"commander.in_goal_box": "stay_eval"}), tmp_path / "ev", progress=False,
+                 tensorboard=False).learn()
+    for a, b in zip(base.rows, ev.rows):
+        assert (b["success"], b["eval_distance"]) == (a["success_stay"], a["eval_distance_stay"])
+        assert (b["ctrl_dist"], b["boxes"], b["epsilon"]) == (a["ctrl_dist"], a["boxes"], a["epsilon"])
+    np.testing.assert_array_equal(base.agent.commander.q, ev.agent.commander.q)
+
+
 def test_untried_skip_passes_over_entries_never_updated():
     # Next to the goal's box 3, the goal's box was tried 4 times (-0.01) and box 2 never (0.0):
     # the paper's argmax takes the untried 0; "skip" the best tried entry, "skip_eval" only when
