@@ -123,21 +123,29 @@ def group(summaries: list[dict]) -> list[dict]:
             groups[(s["env"], s["algo"])].append(s)
     out = []
     for (env, algo), rs in sorted(groups.items(), key=lambda kv: _order(kv[1][0])):
-        rs = sorted(rs, key=lambda r: r["seed"])
-        lates = [r["late"] for r in rs]
-        out.append({"env": env, "algo": algo, "seeds": [r["seed"] for r in rs], "late": lates,
-                    "mean": _mean(lates), "std": statistics.stdev(lates) if len(lates) > 1 else 0.0,
-                    "collapses": sum(r["collapse"] for r in rs), "runs": len(rs)})
+        out.append({"env": env, "algo": algo, **_over_seeds(rs)})
     return out
 
 
+def _over_seeds(rs: list[dict]) -> dict:
+    """Runs' summaries (one per seed) as a group's figures: seeds, late per seed, mean, std (the
+    sample one; 0 for one seed), late collapses, runs."""
+    rs = sorted(rs, key=lambda r: r["seed"])
+    lates = [r["late"] for r in rs]
+    return {"seeds": [r["seed"] for r in rs], "late": lates, "mean": _mean(lates),
+            "std": statistics.stdev(lates) if len(lates) > 1 else 0.0,
+            "collapses": sum(r["collapse"] for r in rs), "runs": len(rs)}
+
+
 def group_table(groups: list[dict]) -> str:
-    lines = ["| env | algo | seeds | late success per seed (last 40% of evaluations) | mean +- std | late collapses |",
-             "|---|---|---|---|---|---|"]
+    """`group`'s rows (or `variant_groups`', with their evaluation column) as a markdown table."""
+    ev = bool(groups) and "evaluation" in groups[0]
+    lines = [f"| env | algo | {'evaluation | ' if ev else ''}seeds | late success per seed (last 40% of evaluations) "
+             f"| mean +- std | late collapses |", "|---|---|---|---|---|---|" + ("---|" if ev else "")]
     for g in groups:
-        lines.append(f"| {g['env']} | {g['algo'].upper()} | {','.join(map(str, g['seeds']))} | "
-                     f"{' '.join(f'{x:.2f}' for x in g['late'])} | {g['mean']:.2f} +- {g['std']:.2f} | "
-                     f"{g['collapses']} of {g['runs']} |")
+        lines.append(f"| {g['env']} | {g['algo'].upper()} | {g['evaluation'] + ' | ' if ev else ''}"
+                     f"{','.join(map(str, g['seeds']))} | {' '.join(f'{x:.2f}' for x in g['late'])} | "
+                     f"{g['mean']:.2f} +- {g['std']:.2f} | {g['collapses']} of {g['runs']} |")
     return "\n".join(lines)
 
 
@@ -159,22 +167,12 @@ def variant_groups(summaries: list[dict]) -> list[dict]:
     out = []
     for (env, algo, ev), rs in sorted(groups.items(), key=lambda kv: (*_order({**kv[1][0], "algo": kv[0][1]}),
                                                                       kv[0][2] != "own", kv[0][2])):
-        rs = sorted(rs, key=lambda r: r["seed"])
-        lates = [r["late"] for r in rs]
-        out.append({"env": env, "algo": algo, "evaluation": ev, "seeds": [r["seed"] for r in rs], "late": lates,
-                    "mean": _mean(lates), "std": statistics.stdev(lates) if len(lates) > 1 else 0.0,
-                    "collapses": sum(r["collapse"] for r in rs), "runs": len(rs)})
+        out.append({"env": env, "algo": algo, "evaluation": ev, **_over_seeds(rs)})
     return out
 
 
 def variant_table(groups: list[dict]) -> str:
-    lines = ["| env | algo | evaluation | seeds | late success per seed | mean +- std | late collapses |",
-             "|---|---|---|---|---|---|---|"]
-    for g in groups:
-        lines.append(f"| {g['env']} | {g['algo'].upper()} | {g['evaluation']} | {','.join(map(str, g['seeds']))} | "
-                     f"{' '.join(f'{x:.2f}' for x in g['late'])} | {g['mean']:.2f} +- {g['std']:.2f} | "
-                     f"{g['collapses']} of {g['runs']} |")
-    return "\n".join(lines)
+    return group_table(groups)
 
 
 def _cell(x) -> str:
