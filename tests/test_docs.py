@@ -39,26 +39,49 @@ def run_python(code: str, cwd: Path = REPO, timeout: float = 300) -> subprocess.
                           timeout=timeout)
 
 
+def _split_unquoted(line: str) -> list[str]:
+    """`line` cut at each `;` and `&&` outside quotes, as the shell separates commands."""
+    parts, cur, quote, i = [], [], None, 0
+    while i < len(line):
+        c = line[i]
+        if quote:
+            quote = None if c == quote else quote
+        elif c in "'\"":
+            quote = c
+        elif c == ";" or line.startswith("&&", i):
+            parts.append("".join(cur))
+            cur, i = [], i + (2 if c == "&" else 1)
+            continue
+        cur.append(c)
+        i += 1
+    return parts + ["".join(cur)]
+
+
 def commands(body: str) -> list[list[str]]:
     """The command lines of a shell block as argument lists: continuation lines joined, comments
-    dropped, `a; b` and `a && b` split, and `for VAR in A B ...; do ...; done` unrolled to its
-    first value (`$VAR` -> A), which is enough to check what the commands accept."""
+    dropped, `a; b` and `a && b` split (not inside quotes), `V="..."` read into later `$V`, and
+    `for VAR in A B ...; do ...; done` unrolled to its first value (`$VAR` -> A), which is enough to
+    check what the commands accept."""
     text = body.replace("\\\n", " ")
-    out, loop = [], {}
+    out, loop, assigned = [], {}, {}
     for line in text.splitlines():
         line = line.split(" #")[0].strip()
         if not line or line.startswith("#"):
             continue
-        for part in re.split(r";|&&", line):
+        for part in _split_unquoted(line):
             part = re.sub(r"^(do|then)\s+", "", part.strip())
             if m := re.match(r"^for\s+(\w+)\s+in\s+(\S+)", part):
                 loop[m[1]] = m[2]
                 continue
             if not part or re.match(r"^(done|fi)\b", part):
                 continue
-            for var, value in loop.items():
-                part = re.sub(rf"\${var}\b", value, part)
-            out.append(shlex.split(part))
+            for var, value in {**loop, **assigned}.items():
+                part = re.sub(rf"\${var}\b", lambda _: value, part)
+            argv = shlex.split(part)
+            if len(argv) == 1 and (m := re.match(r"^([A-Za-z_]\w*)=(.*)$", argv[0], re.S)):
+                assigned[m[1]] = m[2]   # V="a b; c": later $V reads it
+                continue
+            out.append(argv)
     return out
 
 
@@ -100,6 +123,8 @@ def test_shell_commands_are_split_as_a_user_types_them():
             "verify audit runs/demo; verify history runs/demo   # the audit\n# a comment\n")
     assert commands(body) == [["star", "train", "--seed", "0", "--out", "runs/x-s0"],
                               ["verify", "audit", "runs/demo"], ["verify", "history", "runs/demo"]]
+    body = 'V="a: k=1; b: k=2"\nstar train --set "run.eval_variants=$V" && star report runs\n'
+    assert commands(body) == [["star", "train", "--set", "run.eval_variants=a: k=1; b: k=2"], ["star", "report", "runs"]]
 
 
 # ------------------------------------------------------------------ python blocks
