@@ -30,7 +30,7 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
-from star.report import find_runs, group, group_table, summarize, variant_groups, variant_table
+from star.report import find_runs, group, group_table, summarize, variant_groups
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGETS = {"PointMaze-v0": 0.9, "PointFall-v0": 0.8, "PointMazeCam-v0": 0.7}
@@ -129,7 +129,7 @@ def main(argv=None) -> int:
     variants = variant_groups(runs)
     if variants:
         print("\nEvaluation variants (the same runs, each evaluation repeated under other Commander decision rules):\n")
-        print(variant_table(variants))
+        print(group_table(variants))
     out = ROOT / "benchmarks" / "results" / f"star_comparison{a.tag}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"roots": a.roots, "runs": runs, "star": verdicts,

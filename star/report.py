@@ -31,7 +31,7 @@ from reach.files import json_loads
 from .algos import ALGOS
 from .run import LOCK, RunDir, RunDirError, atomic_write_text
 
-__all__ = ["LATE_FRACTION", "late_success", "late_collapse", "summarize", "variant_groups", "variant_table",
+__all__ = ["LATE_FRACTION", "late_success", "late_collapse", "summarize", "variant_groups", "group_table",
            "find_runs", "group", "markdown", "write_report", "folder_kind", "check_folder", "REPORT_FILES", "SWEEP_FILE",
            "MARK", "SWEEP_MARK"]
 
@@ -171,10 +171,6 @@ def variant_groups(summaries: list[dict]) -> list[dict]:
     return out
 
 
-def variant_table(groups: list[dict]) -> str:
-    return group_table(groups)
-
-
 def _cell(x) -> str:
     return "-" if x is None else str(x)
 
@@ -196,7 +192,7 @@ def markdown(summaries: list[dict], failed: dict[str, str] | None = None) -> str
     variants = variant_groups(summaries)
     if variants:
         parts.append("Evaluation variants (run.eval_variants: the same runs, each evaluation repeated under "
-                     "other Commander decision rules):\n\n" + variant_table(variants))
+                     "other Commander decision rules):\n\n" + group_table(variants))
     left = [f"- {s['name']}: at step {s['steps']} of {s['budget']}" for s in summaries if not s["complete"]]
     if left:
         parts.append("Left out (not complete):\n" + "\n".join(left))

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from star.config import Config, ConfigError, parse_eval_variants
-from star.report import late_collapse, summarize, variant_groups, variant_table
+from star.report import group_table, late_collapse, summarize, variant_groups
 from star.run import RunDir
 from star.train import Trainer
 from verify.run import load_goal_sequences, load_partition
@@ -98,7 +98,7 @@ def test_variants_leave_training_exactly_as_without_them(tmp_path):
     groups = variant_groups([summary, summarize(RunDir(tmp_path / "plain"))])
     assert [g["evaluation"] for g in groups] == ["own", "avoid", "stay"]
     assert groups[0]["late"] == [summary["late"]] and groups[2]["late"] == [summary["variants"]["stay"]["late"]]
-    assert "| PointMaze-v0 | STAR | stay | 0 |" in variant_table(groups)
+    assert "| PointMaze-v0 | STAR | stay | 0 |" in group_table(groups)
 
 
 def test_a_late_collapse_is_the_last_fifth_below_the_middle_fifth():
