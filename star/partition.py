@@ -95,18 +95,27 @@ class Partition:
     def volumes(self) -> np.ndarray:
         return np.prod(self.uppers - self.lowers, axis=-1)
 
+    def inside(self, states, lowers, uppers) -> np.ndarray:
+        """(B, M) bool: state b lies in box m of the boxes (lowers, uppers) (M, d) under `lookup`'s
+        rule: half-open `[lower, upper)`, closed on faces on the covered box's upper boundary, after
+        clipping the states onto `[low, high]`. So a set of boxes that partition part of this
+        partition holds exactly the states `lookup` would assign to it once they replace that part
+        (a state on a face between two children belongs to the upper one only)."""
+        s = np.clip(np.asarray(states, dtype=np.float64).reshape(-1, self.dim), self.low, self.high)[:, None, :]
+        lo = np.asarray(lowers, dtype=np.float64).reshape(-1, self.dim)
+        hi = np.asarray(uppers, dtype=np.float64).reshape(-1, self.dim)
+        top = hi >= self.high  # (M, d): faces on the covered box's upper boundary
+        return ((s >= lo) & ((s < hi) | (top & (s <= hi)))).all(-1)
+
     def lookup(self, states, chunk: int = 8192) -> np.ndarray:
         """Indices (B,) of the box holding each state of `states` (B, d) (or a single (d,) state
         -> an int). Vectorised over states and boxes."""
         s = np.asarray(states, dtype=np.float64)
         single = s.ndim == 1
-        s = np.clip(s.reshape(-1, self.dim), self.low, self.high)
-        top = self.uppers >= self.high  # (N, d): faces on the covered box's upper boundary
+        s = s.reshape(-1, self.dim)
         out = np.empty(len(s), dtype=np.int64)
         for a in range(0, len(s), chunk):
-            x = s[a:a + chunk, None, :]  # (b, 1, d)
-            inside = ((x >= self.lowers) & ((x < self.uppers) | (top & (x <= self.uppers)))).all(-1)  # (b, N)
-            out[a:a + chunk] = inside.argmax(-1)
+            out[a:a + chunk] = self.inside(s[a:a + chunk], self.lowers, self.uppers).argmax(-1)
         return int(out[0]) if single else out
 
     def distance_to(self, point) -> np.ndarray:

@@ -111,14 +111,17 @@ def _two_parts(r: PairResult) -> tuple[np.ndarray, np.ndarray, list[str]]:
 
 
 def support(store, partition, i: int, j: int, lowers, uppers) -> int:
-    """Real transitions of the pair (G_i, G_j) that start in one of the boxes (lowers, uppers)
-    and end in G_j."""
+    """Real transitions of the pair (G_i, G_j) that start in one of the boxes (lowers, uppers) and
+    end in G_j, a state counted where the partition puts it (`Partition.inside`, `lookup`:
+    half-open boxes): a part whose only states lie on its upper face holds none of them once it
+    is a box (PointFall's platform states all have z = 4.5, the midpoint of [3, 6]; closed boxes
+    gave the empty slab z in [3, 4.5) the support of the states above it)."""
     rows = store.rows(i, int(partition.uids[j]))
     if not len(rows):
         return 0
     psi, nxt = store.psi[rows], store.psi_next[rows]
-    start_in = ((psi[:, None] >= lowers[None]) & (psi[:, None] <= uppers[None])).all(-1).any(-1)
-    end_in = ((nxt >= partition.lowers[j]) & (nxt <= partition.uppers[j])).all(-1)
+    start_in = partition.inside(psi, lowers, uppers).any(-1)
+    end_in = partition.lookup(nxt) == j
     return int((start_in & end_in).sum())
 
 

@@ -90,6 +90,34 @@ def test_no_split_without_a_real_transition_from_the_reaching_part():
     assert r.children
 
 
+def test_support_counts_a_state_where_the_partition_puts_it():
+    """The reaching part is [0, 4.5] x [0, 8]; a real transition into G_j from x = 4.5 exactly starts
+    on its upper face, which after the split belongs to the other child (boxes are half-open), so
+    it is no support: no split. Before: the closed test counted it and split on the model alone
+    (PointFall-v0: every platform state has z = 4.5, and the empty slab z in [3, 4.5) of a
+    bridge box was made a box and targeted)."""
+    p = _setup()
+    cfg = RefineConfig(min_volume_ratio=0.01, max_depth=8)
+    store = _store_with(p, [([4.5, 3.0], [15.0, 3.5])])
+    cmd = Commander(len(p), CommanderConfig())
+    (r,) = refine(HandBuiltModel(), p, cmd, store, [(0, 2)], cfg)
+    assert r.support == 0 and not r.children and len(p) == 3 and "real transitions" in r.note
+    store = _store_with(p, [([4.5 - 1e-9, 3.0], [15.0, 3.5])])  # just inside: support, split
+    (r,) = refine(HandBuiltModel(), p, cmd, store, [(0, 2)], cfg)
+    assert r.support == 1 and len(r.children) == 2
+    child = [c for c, v in zip(r.children, r.verdicts) if v == "reach"][0]
+    assert p.lookup([4.5, 3.0]) != child and p.lookup([4.5 - 1e-9, 3.0]) == child
+
+
+def test_partition_inside_is_lookups_membership():
+    p = Partition([0, 0], [20, 8], [[0, 0], [8, 0], [10, 0]], [[8, 8], [10, 8], [20, 8]])
+    pts = np.array([[0, 0], [8, 3], [10, 8], [20, 8], [7.999, 8], [25, -1], [10, 4]], float)
+    ins = p.inside(pts, p.lowers, p.uppers)
+    assert (ins.sum(-1) == 1).all()  # every point (clipped) in exactly one box
+    assert (ins.argmax(-1) == p.lookup(pts)).all()
+    assert p.lookup(pts).tolist() == [0, 1, 2, 2, 0, 2, 2]
+
+
 def test_leaves_mode_keeps_every_leaf_and_two_mode_merges():
     p = _setup()
     cfg = RefineConfig(min_volume_ratio=0.01, max_depth=8, split_mode="leaves")
