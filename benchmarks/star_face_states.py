@@ -14,6 +14,7 @@ finished run.
 
 from __future__ import annotations
 
+import argparse
 import glob
 import json
 import sys
@@ -41,10 +42,9 @@ def face_states(run: Path) -> tuple[int, int, dict]:
 
 
 def main(argv=None) -> int:
-    runs = [Path(a) for a in (sys.argv[1:] if argv is None else argv)]
-    if not runs:
-        print(__doc__.split("\n\n")[1].strip(), file=sys.stderr)
-        return 2
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("runs", nargs="+", type=Path, help="finished run folders (checkpoint.pt, partition.json)")
+    runs = ap.parse_args(argv).runs
     bad = [r for r in runs if not (r / "checkpoint.pt").is_file() or not (r / "partition.json").is_file()]
     if bad:
         print(f"not a finished STAR/GARA run (no checkpoint.pt and partition.json): {', '.join(map(str, bad))}",
