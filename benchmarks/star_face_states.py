@@ -1,6 +1,7 @@
 """Which finished STAR/GARA runs a change of box membership on faces can touch: for each run, the
-Commander transitions it stored (start and end states, from checkpoint.pt) that lie exactly on an
-internal face of a box of any of its partitions (snapshots/*/partition.json and the final one).
+Commander transitions it stored (start and end states, from checkpoint.pt) that lie exactly on the
+plane of an internal face of a box of any of its partitions (snapshots/*/partition.json and the
+final one; a plane, not the face itself, so the test can only over-count).
 
     python3 benchmarks/star_face_states.py RUN [RUN ...]
 
@@ -15,28 +16,27 @@ finished run.
 from __future__ import annotations
 
 import argparse
-import glob
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
-import torch
+
+from star.run import SNAPSHOTS, RunDir, RunDirError
+from verify.run import RunFormatError, load_partition
 
 
 def face_states(run: Path) -> tuple[int, int, dict]:
     """(stored states, internal faces seen, {(dim, value): states on that face})."""
-    ck = torch.load(run / "checkpoint.pt", weights_only=True, map_location="cpu")
-    store = ck["agent"]["store"]
+    store = RunDir(run).load_checkpoint()["agent"]["store"]
     n = int(store["size"])
-    pts = np.concatenate([np.asarray(store[k]["__ndarray__"])[:n] for k in ("psi", "psi_next")])
+    pts = np.concatenate([store[k][:n] for k in ("psi", "psi_next")])
     faces = set()
-    for f in sorted(glob.glob(str(run / "snapshots" / "*" / "partition.json"))) + [str(run / "partition.json")]:
-        p = json.loads(Path(f).read_text())
-        low, high = p["low"], p["high"]
-        for b in p["boxes"]:
-            for k in range(len(low)):
-                faces.update((k, v) for v in (b["lower"][k], b["upper"][k]) if low[k] < v < high[k])
+    for f in sorted((run / SNAPSHOTS).glob("*/partition.json")) + [run / "partition.json"]:
+        p = load_partition(f)
+        low, high = p.low.tolist(), p.high.tolist()
+        for lo, hi in zip(p.boxes.lower.tolist(), p.boxes.upper.tolist()):
+            for k in range(p.dim):
+                faces.update((k, v) for v in (lo[k], hi[k]) if low[k] < v < high[k])
     hits = {(k, v): int((pts[:, k] == v).sum()) for k, v in sorted(faces)}
     return len(pts), len(faces), {f: c for f, c in hits.items() if c}
 
@@ -51,7 +51,11 @@ def main(argv=None) -> int:
               file=sys.stderr)
         return 2
     for r in runs:
-        n, f, hits = face_states(r)
+        try:
+            n, f, hits = face_states(r)
+        except (RunDirError, RunFormatError) as e:
+            print(f"{r}: {e}", file=sys.stderr)
+            return 2
         on = ", ".join(f"psi[{k}] = {v:g}: {c}" for (k, v), c in hits.items()) or "none"
         print(f"{r.name}: {n} stored states, {f} internal faces, states on a face: {on}")
     return 0
