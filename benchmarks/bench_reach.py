@@ -11,7 +11,8 @@ shared machine) and the mean output width. "deeppoly/backsub" is DeepPoly
 without per-layer concretisation (CROWN's bound), the reference for width; "alpha-crown" is DeepPoly with the output bounds' slopes optimised
 per box (20 Adam steps); "interval/compiled"
 is `Interval(compile=True)` (the same bounds through torch.compile; its compilation happens in
-the warm-up call, outside the timing).
+the warm-up call, outside the timing); "interval/native" is `Interval(native=True)` (the same
+formulas in reach's C++ kernel, reach/native; built at the first call, outside the timing).
 Prints a table and writes JSON.
 """
 
@@ -29,13 +30,14 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from reach import Box, get_domain  # noqa: E402
+from reach import Box, get_domain, native  # noqa: E402
 from reach.testing import random_network  # noqa: E402
 
 NETWORKS = {"15-32-32-5": [15, 32, 32, 5], "5-(6x50)-5": [5, 50, 50, 50, 50, 50, 50, 5]}
 DOMAINS = [
     ("interval", {}),
     ("interval/compiled", {"compile": True}),  # the same bounds through torch.compile (its warm-up call compiles)
+    ("interval/native", {"native": True}),  # the same formulas in reach's C++ kernel (built before the timing)
     ("zonotope", {}),
     ("deeppoly", {}),
     ("deeppoly/backsub", {"concretize_every_layer": False}),
@@ -132,6 +134,10 @@ def main(argv=None) -> int:
         "box half-widths": {"15-32-32-5": 0.1, "5-(6x50)-5": 0.05},
         "load average (1, 5, 15 min) at start and end": [list(load_start), list(os.getloadavg())],
     }
+    if "interval/native" in domains:  # where the kernel cannot be built the row is the torch code's: say so
+        meta["interval/native"] = native.unavailable() or "reach's C++ kernel ran"
+        if native.unavailable():
+            print(f"interval/native: {native.unavailable()}; its rows are the torch code's")
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(args.json).with_suffix(".tmp")
     tmp.write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))

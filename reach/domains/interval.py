@@ -5,11 +5,19 @@
 through `torch.compile`: the input widening, each layer's centre, radius, magnitude, error term,
 outward rounding and ReLU fused into a few loops around the matrix products, 1.2-2.4x the
 eager speed on this project's benchmark networks (docs/reach.md, "Compiled interval"). Its
-floating-point argument is the eager one: see `compile_ok`."""
+floating-point argument is the eager one: see `compile_ok`.
+
+`Interval(native=True)` runs them in reach's C++ kernel (reach/native/interval.cpp, compiled
+for this CPU at first use): the whole network per tile of 16 boxes, every layer's quantities
+kept in cache, one vector lane per box. Same formulas and outward roundings; only the order of
+the additions inside each product differs, which the error model covers (docs/reach.md,
+"Native code"). CPU tensors only; elsewhere, or where it cannot be built, the torch code runs."""
 
 from __future__ import annotations
 
+import ctypes
 import warnings
+from collections import OrderedDict
 
 import torch
 
@@ -107,24 +115,92 @@ def _run_compiled(dom: Domain, layers, lo, hi):
         return None
 
 
+_native_warned = False
+_native_static: OrderedDict = OrderedDict()  # per (params list, sound): its ctypes arrays (_native_arrays)
+_NATIVE_STATIC_MAX = 32
+
+
+def _native_arrays(dom: Domain, layers: list[LayerParams]):
+    """The per-network arguments of the native kernel (widths, ReLU flags, weight and bias
+    pointers, error coefficients), built once per parameter list: the entry keeps the list, so
+    the tensors the pointers name stay alive while it is cached."""
+    key = (id(layers), dom.sound)
+    hit = _native_static.get(key)
+    if hit is not None and hit[0] is layers:
+        _native_static.move_to_end(key)
+        return hit[1]
+    L = len(layers)
+    Ws = [p.W.contiguous() for p in layers]
+    bs = [p.b.contiguous() for p in layers]
+    arrays = ((ctypes.c_int32 * (L + 1))(layers[0].n_in, *(p.n_out for p in layers)),
+              (ctypes.c_int32 * L)(*(int(p.relu) for p in layers)),
+              (ctypes.c_void_p * L)(*(w.data_ptr() for w in Ws)),
+              (ctypes.c_void_p * L)(*(b.data_ptr() for b in bs)),
+              (ctypes.c_double * L)(*(dom.layer_rel(p) if dom.sound else 0.0 for p in layers)),
+              (ctypes.c_double * L)(*(dom.layer_abs(p) if dom.sound else 0.0 for p in layers)),
+              Ws, bs)
+    _native_static[key] = (layers, arrays)
+    while len(_native_static) > _NATIVE_STATIC_MAX:
+        _native_static.popitem(last=False)
+    return arrays
+
+
+def _run_native(dom: Domain, layers: list[LayerParams], lo: torch.Tensor, hi: torch.Tensor):
+    """`_propagate` in the native kernel, or None where it cannot run (a tensor off the CPU, no
+    library: reach.native.unavailable() says why)."""
+    if lo.device.type != "cpu":
+        return None
+    from .. import native
+
+    global _native_warned
+    lib = native.library()
+    if lib is None:
+        if not _native_warned:
+            _native_warned = True
+            warnings.warn(f"reach: Interval(native=True): {native.unavailable()}; running the torch code",
+                          RuntimeWarning, stacklevel=3)
+        return None
+    fn = lib.reach_interval_f32 if lo.dtype == torch.float32 else lib.reach_interval_f64
+    dims, relu, W, b, rel, abs_, _, _ = _native_arrays(dom, layers)
+    lo, hi = lo.contiguous(), hi.contiguous()
+    B, L = lo.shape[0], len(layers)
+    in_lo, in_hi = torch.empty_like(lo), torch.empty_like(hi)
+    zs = [(torch.empty(B, p.n_out, dtype=lo.dtype), torch.empty(B, p.n_out, dtype=lo.dtype)) for p in layers]
+    z_lo = (ctypes.c_void_p * L)(*(z[0].data_ptr() for z in zs))
+    z_hi = (ctypes.c_void_p * L)(*(z[1].data_ptr() for z in zs))
+    fn(B, L, dims, relu, W, b, rel, abs_, lo.data_ptr(), hi.data_ptr(), in_lo.data_ptr(), in_hi.data_ptr(),
+       z_lo, z_hi, int(dom.sound), torch.get_num_threads())
+    x_lo, x_hi = interval_relu(*zs[-1]) if layers[-1].relu else zs[-1]
+    return in_lo, in_hi, zs, x_lo, x_hi
+
+
 class Interval(Domain):
     """IBP. `run` returns a Result whose `layer_bounds` are the pre-activation boxes.
     `compile=True`: the same computation through `torch.compile` (the first call for a network
     architecture and dtype compiles for a few seconds; where compilation is refused or fails,
-    the eager code runs: `compile_ok()` says why)."""
+    the eager code runs: `compile_ok()` says why).
+    `native=True`: the same computation in reach's C++ kernel (reach.native; built for this CPU
+    on first use, a second or two, cached), for boxes on the CPU; where it cannot run, the
+    compiled or eager code does (`reach.native.unavailable()` says why)."""
 
     name = "interval"
 
-    def __init__(self, sound: bool = True, dtype: torch.dtype = torch.float64, compile: bool = False):
+    def __init__(self, sound: bool = True, dtype: torch.dtype = torch.float64, compile: bool = False,
+                 native: bool = False):
         super().__init__(sound, dtype)
-        if not isinstance(compile, bool):
-            raise TypeError(f"interval: compile must be True or False, got {compile!r}")
+        for what, v in (("compile", compile), ("native", native)):
+            if not isinstance(v, bool):
+                raise TypeError(f"interval: {what} must be True or False, got {v!r}")
         self.compile = compile
+        self.native = native
 
     def run(self, network: Network, box: Box) -> Result:
         lo, hi, batch_shape, empty = self.prepare(network, box, widen=False)
-        layers = tuple(network.params(self.dtype, lo.device))
-        done = _run_compiled(self, layers, lo, hi) if self.compile else None
+        params = network.params(self.dtype, lo.device)
+        done = _run_native(self, params, lo, hi) if self.native else None
+        layers = tuple(params)
+        if done is None and self.compile:
+            done = _run_compiled(self, layers, lo, hi)
         lo, hi, layer_bounds, x_lo, x_hi = done if done is not None else _propagate(self, layers, lo, hi)
         out = self.finish(x_lo, x_hi, batch_shape, empty)
         return Result(out, list(layer_bounds), Box(lo, hi, _check=False))

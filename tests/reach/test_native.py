@@ -1,0 +1,183 @@
+"""`Interval(native=True)`: the eager formulas in reach's C++ kernel (reach/native/interval.cpp).
+Only the order of the additions inside each product differs from torch's, so its bounds are
+the eager ones up to a few units of rounding, its input widening is the eager one exactly, and
+it is checked for soundness like every domain: sampled, vertex and gradient-searched points,
+float32 and float64, tiny and realistic networks, hypothesis-drawn networks and boxes. Where the
+library cannot be built, the torch code runs (and says so once)."""
+
+import warnings
+
+import pytest
+import torch
+from hypothesis import given, settings
+
+from reach import Box, bounds, get_domain, native
+from reach.domains import interval as interval_module
+from reach.network import Network
+from reach.rounding import gamma
+from reach.testing import check_sound, network_and_box, random_network
+
+needs_native = pytest.mark.skipif(native.unavailable() is not None,
+                                  reason=f"reach's native kernel cannot be built here: {native.unavailable()}")
+
+NETWORKS = {"15-32-32-5": [15, 32, 32, 5], "5-(6x50)-5": [5, 50, 50, 50, 50, 50, 50, 5], "3-5-2": [3, 5, 2]}
+
+
+def _batch(n_in, batch, seed, scale=1.0):
+    g = torch.Generator().manual_seed(seed)
+    c = torch.randn(batch, n_in, generator=g, dtype=torch.float64) * scale
+    hw = torch.rand(batch, n_in, generator=g, dtype=torch.float64) * 0.3 * scale
+    hw[::5] = 0.0  # zero-width boxes
+    return Box(c - hw, c + hw)
+
+
+def _close(a: torch.Tensor, b: torch.Tensor, dtype, n_terms: int) -> bool:
+    """Equal up to the rounding of sums of n_terms in another order: gamma_n of the magnitude."""
+    tol = 4 * gamma(n_terms + 4, dtype) * (a.abs() + b.abs() + 1.0)
+    return bool(((a - b).abs() <= tol).all())
+
+
+@needs_native
+@pytest.mark.parametrize("sound", [True, False])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("name", list(NETWORKS))
+def test_native_interval_computes_the_eager_bounds(name, dtype, sound):
+    net = random_network(NETWORKS[name], seed=3)
+    eager, fast = (get_domain("interval", sound=sound, dtype=dtype, native=n) for n in (False, True))
+    width = max(NETWORKS[name])
+    # tile edges (8 float32 / 4 float64 boxes), the threads' split (from 512 boxes a thread)
+    for batch in (1, 3, 4, 5, 7, 8, 9, 33, 1100, 2048):
+        box = _batch(net.input_dim, batch, seed=batch)
+        a, b = eager.run(net, box), fast.run(net, box)
+        assert torch.equal(a.input.lower, b.input.lower) and torch.equal(a.input.upper, b.input.upper)
+        assert len(a.layer_bounds) == len(b.layer_bounds)
+        for (al, ah), (bl, bh) in zip(a.layer_bounds, b.layer_bounds):
+            assert al.dtype == bl.dtype == dtype and al.shape == bl.shape
+            assert _close(al, bl, dtype, width) and _close(ah, bh, dtype, width), (name, dtype, sound, batch)
+        assert torch.equal(a.output.empty, b.output.empty)
+
+
+@needs_native
+def test_native_interval_uses_every_thread_it_is_given_and_the_answer_does_not_depend_on_it():
+    net = random_network([15, 32, 32, 5], seed=1)
+    box = _batch(15, 5000, seed=2)
+    old = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = bounds(net, box, "interval", native=True, dtype=torch.float32)
+        torch.set_num_threads(2)
+        two = bounds(net, box, "interval", native=True, dtype=torch.float32)
+    finally:
+        torch.set_num_threads(old)
+    assert torch.equal(one.lower, two.lower) and torch.equal(one.upper, two.upper)  # per box, same order
+
+
+@needs_native
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_native_interval_charges_the_rounding_terms(dtype):
+    """At zero-width boxes only the error terms separate the bounds from the outputs: the sound
+    native bounds must be wider than its unsound ones by at least the terms the eager code
+    charges (a kernel that dropped them, or their outward rounding, fails here), and must hold the
+    float32 and float64 outputs."""
+    net = random_network([15, 32, 32, 5], seed=5)
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(300, 15, generator=g, dtype=torch.float64)
+    box = Box(x, x.clone())
+    sound = bounds(net, box, "interval", native=True, dtype=dtype)
+    loose = bounds(net, box, "interval", native=True, dtype=dtype, sound=False)
+    eager = bounds(net, box, "interval", dtype=dtype)
+    assert ((loose.lower - sound.lower) > 0).all() and ((sound.upper - loose.upper) > 0).all()
+    eager_margin = torch.minimum(eager.upper - eager.lower, sound.upper - sound.lower)
+    assert ((sound.upper - sound.lower) >= 0.5 * eager_margin).all()
+    for d in (torch.float32, torch.float64):
+        y = net(x.to(d)).to(torch.float64)
+        assert (sound.lower.to(torch.float64) <= y).all() and (y <= sound.upper.to(torch.float64)).all()
+
+
+@needs_native
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("name", ["15-32-32-5", "5-(6x50)-5"])
+def test_native_interval_is_sound_on_sampled_vertex_and_gradient_points(name, dtype):
+    net = random_network(NETWORKS[name], seed=7)
+    g = torch.Generator().manual_seed(1)
+    for c in torch.randn(3, net.input_dim, generator=g, dtype=torch.float64):
+        for hw in (1e-3, 0.5):
+            r = check_sound(net, Box(c - hw, c + hw), "interval", dtype=dtype, native=True, samples=512,
+                            pgd_starts=4, pgd_steps=20)
+            assert r.ok, f"{r}; input {r.input.tolist()} bounds {r.bounds}"
+
+
+@needs_native
+@settings(max_examples=40, deadline=None)
+@given(network_and_box())
+def test_native_interval_is_sound_on_drawn_networks_and_boxes(case):
+    net, box = case
+    for dtype in (torch.float32, torch.float64):
+        r = check_sound(net, box, "interval", dtype=dtype, native=True, samples=256, pgd_starts=2, pgd_steps=10)
+        assert r.ok, f"{r}; input {r.input.tolist()} bounds {r.bounds}"
+
+
+@needs_native
+def test_native_interval_keeps_batch_shapes_empty_boxes_a_final_relu_and_overflow():
+    W1, W2 = torch.randn(6, 3, dtype=torch.float64), torch.randn(2, 6, dtype=torch.float64)
+    net = Network.from_layers([(W1, torch.zeros(6, dtype=torch.float64)), (W2, torch.ones(2, dtype=torch.float64))],
+                              relu_last=True)
+    lo = torch.randn(4, 5, 3, dtype=torch.float64)
+    hi = lo + 0.2
+    empty = torch.zeros(4, 5, dtype=torch.bool)
+    empty[1, 2] = True
+    box = Box(lo, hi, empty=empty)
+    a, b = bounds(net, box, "interval"), bounds(net, box, "interval", native=True)
+    assert b.lower.shape == (4, 5, 2) and bool(b.empty[1, 2]) and int(b.empty.sum()) == 1
+    assert _close(a.lower, b.lower, torch.float64, 6) and _close(a.upper, b.upper, torch.float64, 6)
+    assert (b.lower >= 0).all()
+    # inputs near float32's largest: the products overflow to infinities (never NaN bounds that
+    # pass for numbers), where the torch code's do
+    huge = Box(torch.tensor([[-3e38, 0.0, 0.0], [0.0, 3e38, -3e38]]), torch.tensor([[3e38, 1.0, 0.0], [1.0, 3e38, 0.0]]))
+    a = bounds(net, huge, "interval", dtype=torch.float32)
+    b = bounds(net, huge, "interval", dtype=torch.float32, native=True)
+    for x, y in ((a.lower, b.lower), (a.upper, b.upper)):
+        assert torch.equal(torch.isnan(x), torch.isnan(y)) and torch.equal(torch.isinf(x), torch.isinf(y))
+
+
+@needs_native
+def test_native_interval_on_an_empty_batch():
+    net = random_network([4, 9, 3], seed=0)
+    out = bounds(net, Box(torch.zeros(0, 4), torch.zeros(0, 4)), "interval", native=True)
+    assert out.lower.shape == (0, 3)
+
+
+def test_without_the_library_the_torch_code_runs_and_says_so_once(monkeypatch):
+    net = random_network([4, 9, 3], seed=0)
+    box = _batch(4, 64, seed=0)
+    want = bounds(net, box, "interval")
+    monkeypatch.setattr(native, "_tried", True)
+    monkeypatch.setattr(native, "_lib", None)
+    monkeypatch.setattr(native, "_why", "no C++ compiler (set CXX, or install g++ or clang++)")
+    monkeypatch.setattr(interval_module, "_native_warned", False)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        got = bounds(net, box, "interval", native=True)
+        again = bounds(net, box, "interval", native=True)
+    assert torch.equal(got.lower, want.lower) and torch.equal(again.upper, want.upper)
+    said = [str(w.message) for w in caught if "native=True" in str(w.message)]
+    assert len(said) == 1 and "no C++ compiler" in said[0]
+
+
+def test_reach_native_0_switches_the_build_off_and_a_shared_cache_folder_is_refused(monkeypatch, tmp_path):
+    monkeypatch.setenv("REACH_NATIVE", "0")
+    assert native._load() == (None, "switched off by REACH_NATIVE")
+    monkeypatch.delenv("REACH_NATIVE")
+    shared = tmp_path / "cache"
+    shared.mkdir()
+    shared.chmod(0o777)
+    monkeypatch.setenv("REACH_NATIVE_CACHE", str(shared))
+    assert "others may write" in native._private_dir(shared)
+    monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))
+    lib, why = native._load()
+    assert lib is None and "does not run" in why
+
+
+def test_native_must_be_a_bool():
+    with pytest.raises(TypeError, match="native must be True or False, got 1"):
+        get_domain("interval", native=1)
