@@ -31,8 +31,11 @@ own evaluation error, into the constant term using the concrete bounds of the la
 
 from __future__ import annotations
 
+import ctypes
 import math
 import threading
+import warnings
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -218,7 +221,17 @@ def _matmul(M: torch.Tensor, W: torch.Tensor, out: torch.Tensor | None) -> torch
     return out
 
 
+_native_warned = False
+_native_static: OrderedDict = OrderedDict()  # per (params list, sound): the kernel's per-network arguments
+_NATIVE_STATIC_MAX = 32
+
+
 class DeepPoly(Domain):
+    """`native=True`: the same computation in reach's C++ kernel (reach/native/deeppoly.cpp, built
+    for this CPU at first use), one box at a time with its own unstable neurons, for boxes on the
+    CPU and calls without given bounds, slopes, multipliers, known bounds or branching scores
+    (and with `concretize_every_layer`); anything else runs the torch code."""
+
     name = "deeppoly"
 
     def __init__(
@@ -227,8 +240,12 @@ class DeepPoly(Domain):
         dtype: torch.dtype = torch.float64,
         refine_stable: bool = False,
         concretize_every_layer: bool = True,
+        native: bool = False,
     ):
         super().__init__(sound, dtype)
+        if not isinstance(native, bool):
+            raise TypeError(f"deeppoly: native must be True or False, got {native!r}")
+        self.native = native
         self.refine_stable = refine_stable
         # False gives plain back-substitution (CROWN-style): concretised on the input box only,
         # not intersected with interval bounds; it can then be looser than interval.
@@ -492,6 +509,79 @@ class DeepPoly(Domain):
             return z_lo.index_copy(1, rows, new_lo), z_hi.index_copy(1, rows, new_hi)
         return z_lo.scatter(1, rows, new_lo), z_hi.scatter(1, rows, new_hi)
 
+    # ------------------------------------------------------------------ native kernel
+    def _native_arrays(self, params: list[LayerParams]):
+        """The per-network arguments of reach_deeppoly_*: widths, ReLU flags, weight and bias
+        pointers, and per layer the coefficients this class computes in Python (Coef in
+        deeppoly.cpp, 11 doubles), built once per parameter list (the entry keeps the list alive,
+        so the pointers stay valid while it is cached)."""
+        key = (id(params), self.sound)
+        hit = _native_static.get(key)
+        if hit is not None and hit[0] is params:
+            _native_static.move_to_end(key)
+            return hit[1]
+        L, e, dt = len(params), self.err, self.dtype
+        u = e.u
+        coef = []
+        for p in params:
+            if self.sound:
+                G = (gamma(p.n_out, dt) + gamma(3, dt)) * (1 + gamma(3, dt))
+                tiny = self.layer_abs(p) if p.evaluated else e.compute_abs(max(p.n_in, p.n_out))
+                coef += [self.layer_rel(p), self.layer_abs(p),
+                         e.network_rel(p.n_in) if p.evaluated else 0.0, e.network_abs(p.n_in) if p.evaluated else 0.0,
+                         u + G * (1 + 6 * u), G / (1 - gamma(p.n_in + 1, dt)), 1 + u, (1 + 8 * u) / (1 - G), 2 * tiny,
+                         5 * gamma(p.n_out + 2, dt), e.compute_abs(p.n_out)]
+            else:
+                coef += [0.0] * 11
+        n0 = params[0].n_in
+        scalars = [5 * gamma(n0 + 2, dt) if self.sound else 0.0, e.compute_abs(n0), u]
+        Ws = [p.W.contiguous() for p in params]
+        bs = [p.b.contiguous() for p in params]
+        arrays = ((ctypes.c_int32 * (L + 1))(n0, *(p.n_out for p in params)),
+                  (ctypes.c_int32 * L)(*(int(p.relu) for p in params)),
+                  (ctypes.c_void_p * L)(*(w.data_ptr() for w in Ws)),
+                  (ctypes.c_void_p * L)(*(b.data_ptr() for b in bs)),
+                  (ctypes.c_double * len(coef))(*coef), (ctypes.c_double * 3)(*scalars), Ws, bs)
+        _native_static[key] = (params, arrays)
+        while len(_native_static) > _NATIVE_STATIC_MAX:
+            _native_static.popitem(last=False)
+        return arrays
+
+    def _run_native(self, network: Network, box: Box) -> Result | None:
+        """`run` in the native kernel, or None where it cannot run (then the torch code does)."""
+        global _native_warned
+        from .. import native
+
+        lib = native.library()
+        if lib is None:
+            if not _native_warned:
+                _native_warned = True
+                warnings.warn(f"reach: DeepPoly(native=True): {native.unavailable()}; running the torch code",
+                              RuntimeWarning, stacklevel=3)
+            return None
+        lo, hi, batch_shape, empty = self.prepare(network, box)
+        if lo.device.type != "cpu":
+            return None
+        params = network.params(self.dtype, lo.device)
+        dims, relu, W, b, coef, scalars, _, _ = self._native_arrays(params)
+        lo, hi = lo.contiguous(), hi.contiguous()
+        B, L, n_out = lo.shape[0], len(params), params[-1].n_out
+        zs = [(torch.empty(B, p.n_out, dtype=self.dtype), torch.empty(B, p.n_out, dtype=self.dtype)) for p in params]
+        z_lo = (ctypes.c_void_p * L)(*(z[0].data_ptr() for z in zs))
+        z_hi = (ctypes.c_void_p * L)(*(z[1].data_ptr() for z in zs))
+        chained = L > 1  # a one-layer network has no chain: its bounds are interval's, no linear bounds
+        lin_A = torch.empty(B, 2 * n_out, lo.shape[1] if chained else 0, dtype=self.dtype)
+        lin_a = torch.empty(B, 2 * n_out if chained else 0, dtype=self.dtype)
+        fn = lib.reach_deeppoly_f32 if self.dtype == torch.float32 else lib.reach_deeppoly_f64
+        fn(B, L, dims, relu, W, b, coef, scalars, lo.data_ptr(), hi.data_ptr(), z_lo, z_hi, lin_A.data_ptr(),
+           lin_a.data_ptr(), int(self.sound) | (2 * int(self.refine_stable)), torch.get_num_threads())
+        x_lo, x_hi = interval_relu(*zs[-1]) if params[-1].relu else zs[-1]
+        res = Result(self.finish(x_lo, x_hi, batch_shape, empty), zs, Box(lo, hi, _check=False))
+        res.extra["linear"] = (LinearBounds(-lin_A[:, n_out:], -lin_a[:, n_out:], lin_A[:, :n_out], lin_a[:, :n_out])
+                               if chained else None)
+        res.extra["infeasible"] = torch.zeros(B, dtype=torch.bool)
+        return res
+
     # ------------------------------------------------------------------ entry point
     def run(self, network: Network, box: Box, given: list[LayerBounds | None] | None = None,
             branching_scores: bool = False, alpha: list | None = None, lagrange: list | None = None,
@@ -517,6 +607,11 @@ class DeepPoly(Domain):
         stable is not back-substituted (it keeps the interval bounds intersected with them; its
         ReLU is exact either way). Where the two would cross (rounding; a wrong `known`), the
         box keeps its own bounds."""
+        if (self.native and self.concretize_every_layer and given is None and alpha is None and lagrange is None
+                and known is None and not branching_scores and not output_only and box.lower.device.type == "cpu"):
+            res = self._run_native(network, box)
+            if res is not None:
+                return res
         lo, hi, batch_shape, empty = self.prepare(network, box)
         params = network.params(self.dtype, lo.device)
         L = len(params)

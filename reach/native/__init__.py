@@ -35,7 +35,7 @@ from pathlib import Path
 
 __all__ = ["library", "unavailable", "FLAGS", "SOURCES", "cache_dir"]
 
-SOURCES = (Path(__file__).with_name("interval.cpp"),)
+SOURCES = (Path(__file__).with_name("interval.cpp"), Path(__file__).with_name("deeppoly.cpp"))
 FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-pthread", "-ffp-contract=fast", "-fno-fast-math")
 _ARCH_FLAGS = ("-march=native",)  # dropped, with a second try, where the compiler rejects it
 _VERSION = 1  # reach_native_version() of the library this code expects
@@ -141,6 +141,11 @@ def _load() -> tuple[ctypes.CDLL | None, str | None]:
 def _declare(lib: ctypes.CDLL) -> None:
     P = ctypes.c_void_p
     for name in ("reach_interval_f32", "reach_interval_f64"):
+        fn = getattr(lib, name)
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ctypes.c_int64, ctypes.c_int32, P, P, P, P, P, P, P, P, P, P, P, P, ctypes.c_int32,
+                       ctypes.c_int32]
+    for name in ("reach_deeppoly_f32", "reach_deeppoly_f64"):
         fn = getattr(lib, name)
         fn.restype = ctypes.c_int
         fn.argtypes = [ctypes.c_int64, ctypes.c_int32, P, P, P, P, P, P, P, P, P, P, P, P, ctypes.c_int32,

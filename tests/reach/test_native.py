@@ -181,3 +181,132 @@ def test_reach_native_0_switches_the_build_off_and_a_shared_cache_folder_is_refu
 def test_native_must_be_a_bool():
     with pytest.raises(TypeError, match="native must be True or False, got 1"):
         get_domain("interval", native=1)
+
+
+# ---------------------------------------------------------------------------- DeepPoly
+
+
+def _deeppoly_pair(dtype, sound=True, **options):
+    return (get_domain("deeppoly", sound=sound, dtype=dtype, native=n, **options) for n in (False, True))
+
+
+@needs_native
+@pytest.mark.parametrize("sound", [True, False])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("name", list(NETWORKS))
+def test_native_deeppoly_computes_the_eager_bounds_and_linear_bounds(name, dtype, sound):
+    net = random_network(NETWORKS[name], seed=4)
+    eager, fast = _deeppoly_pair(dtype, sound)
+    width = max(NETWORKS[name])
+    for batch in (1, 3, 8, 65, 1100):  # 1100: two threads' halves
+        box = _batch(net.input_dim, batch, seed=batch, scale=0.3)
+        a, b = eager.run(net, box), fast.run(net, box)
+        assert torch.equal(a.input.lower, b.input.lower) and torch.equal(a.input.upper, b.input.upper)
+        for (al, ah), (bl, bh) in zip(a.layer_bounds, b.layer_bounds):
+            assert al.dtype == bl.dtype == dtype and al.shape == bl.shape
+            # the chains' sums run in another order: a few units of rounding of the bounds' size
+            assert _close(al, bl, dtype, 4 * width) and _close(ah, bh, dtype, 4 * width), (name, dtype, sound, batch)
+        la, lb = a.extra["linear"], b.extra["linear"]
+        for x, y in ((la.lower_A, lb.lower_A), (la.upper_A, lb.upper_A), (la.lower_b, lb.lower_b),
+                     (la.upper_b, lb.upper_b)):
+            assert x.shape == y.shape and _close(x, y, dtype, 4 * width)
+        assert not b.extra["infeasible"].any()
+
+
+@needs_native
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_native_deeppoly_with_a_property_layer_refine_stable_and_one_layer(dtype):
+    net = random_network([6, 20, 20, 4], seed=2)
+    C = torch.tensor([[1.0, -1.0, 0.0, 0.0], [0.0, 1.0, 0.0, -1.0]], dtype=torch.float64)
+    spec = net.with_spec(C, torch.tensor([0.5, -0.25], dtype=torch.float64))  # an unevaluated last layer
+    box = _batch(6, 40, seed=1, scale=0.5)
+    for network, options in ((spec, {}), (net, {"refine_stable": True})):
+        eager, fast = _deeppoly_pair(dtype, **options)
+        a, b = eager.run(network, box), fast.run(network, box)
+        for (al, ah), (bl, bh) in zip(a.layer_bounds, b.layer_bounds):
+            assert _close(al, bl, dtype, 80) and _close(ah, bh, dtype, 80)
+    one = Network.from_layers([(torch.randn(3, 6, dtype=torch.float64), torch.zeros(3, dtype=torch.float64))])
+    a, b = (d.run(one, box) for d in _deeppoly_pair(dtype))
+    assert _close(a.output.lower, b.output.lower, dtype, 8) and b.extra["linear"] is None
+
+
+@needs_native
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_native_deeppoly_charges_the_rounding_terms(dtype):
+    """At zero-width boxes the bounds are the outputs plus the rounding charges only: the native
+    ones must hold the float32 and float64 outputs and be wider than the unsound ones."""
+    net = random_network([15, 32, 32, 5], seed=6)
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(300, 15, generator=g, dtype=torch.float64)
+    box = Box(x, x.clone())
+    sound = bounds(net, box, "deeppoly", native=True, dtype=dtype)
+    loose = bounds(net, box, "deeppoly", native=True, dtype=dtype, sound=False)
+    assert ((loose.lower - sound.lower) > 0).all() and ((sound.upper - loose.upper) > 0).all()
+    for d in (torch.float32, torch.float64):
+        y = net(x.to(d)).to(torch.float64)
+        assert (sound.lower.to(torch.float64) <= y).all() and (y <= sound.upper.to(torch.float64)).all()
+
+
+@needs_native
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("name", ["15-32-32-5", "5-(6x50)-5"])
+def test_native_deeppoly_is_sound_on_sampled_vertex_and_gradient_points(name, dtype):
+    net = random_network(NETWORKS[name], seed=8)
+    g = torch.Generator().manual_seed(2)
+    for c in torch.randn(3, net.input_dim, generator=g, dtype=torch.float64):
+        for hw in (1e-3, 0.3):
+            r = check_sound(net, Box(c - hw, c + hw), "deeppoly", dtype=dtype, native=True, samples=512,
+                            pgd_starts=4, pgd_steps=20)
+            assert r.ok, f"{r}; input {r.input.tolist()} bounds {r.bounds}"
+
+
+@needs_native
+@settings(max_examples=40, deadline=None)
+@given(network_and_box())
+def test_native_deeppoly_is_sound_on_drawn_networks_and_boxes(case):
+    net, box = case
+    for dtype in (torch.float32, torch.float64):
+        r = check_sound(net, box, "deeppoly", dtype=dtype, native=True, samples=256, pgd_starts=2, pgd_steps=10)
+        assert r.ok, f"{r}; input {r.input.tolist()} bounds {r.bounds}"
+
+
+@needs_native
+def test_native_deeppoly_leaves_what_it_does_not_compute_to_the_torch_code(monkeypatch):
+    """Given bounds, slopes, multipliers, known bounds, branching scores and output-only calls run
+    the torch code (their results must be the eager ones exactly); plain calls run the kernel."""
+    from reach.domains import deeppoly as deeppoly_module
+
+    net = random_network([5, 12, 12, 3], seed=1)
+    box = _batch(5, 20, seed=0, scale=0.5)
+    calls = []
+    real = deeppoly_module.DeepPoly._run_native
+    monkeypatch.setattr(deeppoly_module.DeepPoly, "_run_native", lambda self, n, b: calls.append(1) or real(self, n, b))
+    eager, fast = _deeppoly_pair(torch.float64)
+    given_bounds = [None, (torch.full((20, 12), -1.0, dtype=torch.float64), torch.full((20, 12), 1.0, dtype=torch.float64)), None]
+    for kw in ({"given": given_bounds}, {"branching_scores": True}, {"output_only": True}, {"known": given_bounds}):
+        a, b = eager.run(net, box, **kw), fast.run(net, box, **kw)
+        assert torch.equal(a.output.lower, b.output.lower) and torch.equal(a.output.upper, b.output.upper)
+    assert calls == []
+    fast.run(net, box)
+    assert calls == [1]
+
+
+def test_native_deeppoly_without_the_library_runs_the_torch_code_and_says_so_once(monkeypatch):
+    from reach.domains import deeppoly as deeppoly_module
+
+    net = random_network([4, 9, 3], seed=0)
+    box = _batch(4, 16, seed=0)
+    want = bounds(net, box, "deeppoly")
+    monkeypatch.setattr(native, "_tried", True)
+    monkeypatch.setattr(native, "_lib", None)
+    monkeypatch.setattr(native, "_why", "switched off by REACH_NATIVE")
+    monkeypatch.setattr(deeppoly_module, "_native_warned", False)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        got = bounds(net, box, "deeppoly", native=True)
+        bounds(net, box, "deeppoly", native=True)
+    assert torch.equal(got.lower, want.lower) and torch.equal(got.upper, want.upper)
+    said = [str(w.message) for w in caught if "native=True" in str(w.message)]
+    assert len(said) == 1 and "REACH_NATIVE" in said[0]
+    with pytest.raises(TypeError, match="native must be True or False"):
+        get_domain("deeppoly", native="yes")

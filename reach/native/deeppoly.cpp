@@ -1,0 +1,541 @@
+// DeepPoly through a ReLU network, one box at a time: reach's native kernel.
+//
+// The formulas are reach/domains/deeppoly.py's (`DeepPoly.run` without given bounds, slopes,
+// multipliers or known bounds), operation for operation, for one box: per layer the interval
+// bounds from the previous layer's box intersected with plain interval propagation, then, from
+// the second layer on, the back-substitution chain for the neurons unstable in this box (every
+// neuron for the output layer), concretised on every earlier layer's box and the best kept,
+// with the same rounding charges (the input and layer boxes' slack, the substitution error v,
+// 2u of each constant update and concretisation, outward roundings, the ReLU's upper line
+// rounded up). What differs from the torch code: the order of the additions inside each sum
+// (covered by reach/rounding.py's error model: any order, with or without fused multiply-adds
+// or flushed subnormals), the rows of a chain (this box's unstable neurons; torch takes those
+// of the whole batch and keeps, per box, only its unstable ones: the same values), the
+// batch-wide first step (torch's `_shared_relu_step`, another rounding of the same product,
+// charged by the same v) and the pre-scaled box vectors (torch's guard against subnormal
+// products in large batches; the charges do not depend on it). Built without -ffast-math
+// (reach/native/__init__.py).
+//
+// Scalars that torch multiplies as Python floats are passed as doubles and cast to T here, as
+// torch casts them for a T tensor (float32: 1 + 2^-24 becomes 1).
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <limits>
+#include <thread>
+#include <vector>
+
+namespace {
+
+template <typename T>
+struct BitsOf;
+template <>
+struct BitsOf<float> {
+    typedef int32_t I;
+    typedef float V __attribute__((vector_size(32)));
+};
+template <>
+struct BitsOf<double> {
+    typedef int64_t I;
+    typedef double V __attribute__((vector_size(32)));
+};
+
+// Rows and per-neuron vectors are stored padded with zeros to a whole number of vectors, so the
+// inner loops are vector loops without tails (an exact zero changes no sum).
+template <typename T>
+constexpr int lanes() {
+    return int(sizeof(typename BitsOf<T>::V) / sizeof(T));
+}
+
+template <typename T>
+inline int padded(int n) {
+    return (n + lanes<T>() - 1) / lanes<T>() * lanes<T>();
+}
+
+template <typename T>
+inline T hsum(typename BitsOf<T>::V v) {  // the lanes' sum, as a tree (any order is covered)
+    T w[lanes<T>()];
+    for (int t = 0; t < lanes<T>(); ++t) w[t] = v[t];
+    for (int h = lanes<T>() / 2; h > 0; h /= 2)
+        for (int t = 0; t < h; ++t) w[t] = w[t] + w[t + h];
+    return w[0];
+}
+
+template <typename T>
+inline typename BitsOf<T>::V vload(const T* p) {
+    typename BitsOf<T>::V v;
+    __builtin_memcpy(&v, p, sizeof(v));
+    return v;
+}
+
+template <typename T>
+inline void vstore(T* p, typename BitsOf<T>::V v) {
+    __builtin_memcpy(p, &v, sizeof(v));
+}
+
+// out[0 .. NC vectors) = sum_j m[j] A[j][0 .. NC vectors), A's rows `stride` apart: NC
+// accumulators held in registers, the sum over j in order.
+template <typename T, int NC>
+inline void gemv_block(const T* m, int n, const T* A, size_t stride, T* out) {
+    typedef typename BitsOf<T>::V V;
+    constexpr int VL = lanes<T>();
+    V acc[NC];
+    for (int q = 0; q < NC; ++q) acc[q] = V{};
+    for (int j = 0; j < n; ++j) {
+        const V mj = V{} + m[j];
+        const T* row = A + size_t(j) * stride;
+        for (int q = 0; q < NC; ++q) acc[q] += mj * vload<T>(row + q * VL);
+    }
+    for (int q = 0; q < NC; ++q) vstore<T>(out + q * VL, acc[q]);
+}
+
+// out (chunks vectors) = m (n) times A (n rows of `stride`), in blocks of at most 4 vectors
+template <typename T>
+inline void gemv(const T* m, int n, const T* A, size_t stride, int chunks, T* out) {
+    constexpr int VL = lanes<T>();
+    int c = 0;
+    for (; c + 4 <= chunks; c += 4) gemv_block<T, 4>(m, n, A + c * VL, stride, out + c * VL);
+    switch (chunks - c) {
+        case 3: gemv_block<T, 3>(m, n, A + c * VL, stride, out + c * VL); break;
+        case 2: gemv_block<T, 2>(m, n, A + c * VL, stride, out + c * VL); break;
+        case 1: gemv_block<T, 1>(m, n, A + c * VL, stride, out + c * VL); break;
+        default: break;
+    }
+}
+
+// nextafter toward +inf / -inf exactly as torch.nextafter
+template <typename T>
+inline T up(T x) {
+    typedef typename BitsOf<T>::I I;
+    if (x != x || x == std::numeric_limits<T>::infinity()) return x;
+    if (x == 0) return std::numeric_limits<T>::denorm_min();
+    I bits;
+    std::memcpy(&bits, &x, sizeof(T));
+    bits += (x > 0) ? 1 : -1;
+    T y;
+    std::memcpy(&y, &bits, sizeof(T));
+    return y;
+}
+
+template <typename T>
+inline T down(T x) {
+    return -up<T>(-x);
+}
+
+template <typename T>
+inline T absval(T x) {
+    return std::fabs(x);
+}
+
+template <typename T>
+inline T tmax(T a, T b) {  // torch.maximum: NaN propagates
+    return (a != a || a > b) ? a : b;
+}
+
+template <typename T>
+inline T tmin(T a, T b) {  // torch.minimum
+    return (a != a || a < b) ? a : b;
+}
+
+// Per layer k, the coefficients deeppoly.py computes in Python (doubles).
+struct Coef {
+    double layer_rel, layer_abs;  // interval's error term: layer_rel * mag + layer_abs
+    double net_rel, net_abs;      // the network's own error eps = net_rel * mag + net_abs (0 if not evaluated)
+    double v_zmax, v_mag, v_eps, v_up, v_tiny2;  // v = (zmax v_zmax + mag v_mag + eps v_eps) v_up + v_tiny2
+    double box_rel, box_abs;      // x_{k+1}'s box slack: box_rel max(|lo|, |hi|) + box_abs
+};
+
+template <typename T>
+struct Net {
+    int64_t B;
+    int32_t L;
+    const int32_t* dims;
+    const int32_t* relu;
+    const T* const* W;  // (n_out, n_in) row-major
+    const T* const* b;
+    const Coef* coef;
+    double in_box_rel, in_box_abs;  // the input box's slack
+    double u;                       // unit roundoff (0 when not sound)
+    bool sound;
+    bool refine_stable;
+    const T* lo;  // (B, n0): the input box, already widened
+    const T* hi;
+    T* const* z_lo;  // L (B, n_k)
+    T* const* z_hi;
+    T* lin_A;  // (B, 2 n_L, n0): the output chain's final rows (upper rows, then negated lower rows)
+    T* lin_a;  // (B, 2 n_L)
+    std::vector<std::vector<T>> Wp;  // W[k] with rows padded to padded(n_in) (zeros)
+    std::vector<std::vector<T>> WTp;  // W[k] transposed, rows padded to padded(n_out) (zeros)
+    std::vector<std::vector<T>> AWTp;  // |W[k]| transposed, the same layout
+};
+
+template <typename T>
+struct Scratch {
+    // per layer, this box: z bounds, relaxation, x_{k+1}'s box vectors, the substitution constants
+    std::vector<std::vector<T>> zl, zh, su, tu, sl, lower, upper, cneg, cpos;
+    std::vector<T> xl, xh, il, ih, mag, eps, izl, izh, imag, in_lower, in_upper;
+    std::vector<T> lam, M, a, best, work;
+    std::vector<int> rows;
+};
+
+template <typename T>
+void affine_interval(const T* WT, const T* AWT, const T* b, int n_in, int n_out, const T* xl, const T* xh, T rel,
+                     T ab, bool sound, T* work, T* mag, T* zl, T* zh) {
+    // mag = |W| max(|xl|, |xh|) + |b|; z = [W c + b -+ |W| r] -+ (rel mag + ab), outward. WT and
+    // AWT are W and |W| transposed, (n_in, padded(n_out)) with zero padding: each sum runs over
+    // the inputs in order, one lane per output neuron. `work`: 3 n_in + 3 padded(n_out) scratch.
+    const int po = padded<T>(n_out), chunks = po / lanes<T>();
+    T* c = work;
+    T* r = c + n_in;
+    T* mx = r + n_in;
+    T* zc = mx + n_in;
+    T* zr = zc + po;
+    T* mm = zr + po;
+    for (int i = 0; i < n_in; ++i) {
+        c[i] = (xl[i] + xh[i]) / 2;
+        r[i] = (xh[i] - xl[i]) / 2;
+        mx[i] = tmax(absval(xl[i]), absval(xh[i]));
+    }
+    gemv<T>(c, n_in, WT, po, chunks, zc);
+    gemv<T>(r, n_in, AWT, po, chunks, zr);
+    gemv<T>(mx, n_in, AWT, po, chunks, mm);
+    for (int j = 0; j < n_out; ++j) {
+        const T centre = zc[j] + b[j];
+        const T m = mm[j] + absval(b[j]);
+        mag[j] = sound ? m : T(0);
+        T l = centre - zr[j], h = centre + zr[j];
+        if (sound) {
+            const T err = rel * m + ab;
+            l = down<T>(l - err);
+            h = up<T>(h + err);
+        }
+        zl[j] = l;
+        zh[j] = h;
+    }
+}
+
+template <typename T>
+T keep_best(T best, T c1, T c2, T a, T two_u, bool sound) {
+    T val = c1 + c2 + a;
+    if (sound) val = up<T>(val + two_u * (absval(c1) + absval(c2) + absval(a)));
+    return tmin(best, val);
+}
+
+// Upper bounds of the rows [z_k[rows]; -z_k[rows]] (2R) into s.best, from layers 0..k-1 of s.
+// Rows are stored with the padded width of the layer they are over.
+template <typename T>
+void backsubstitute(const Net<T>& net, Scratch<T>& s, int k, int R, bool keep_linear, int64_t box) {
+    typedef typename BitsOf<T>::V V;
+    constexpr int VL = lanes<T>();
+    const int nk_in = net.dims[k], pk = padded<T>(nk_in);
+    const T* Wk = net.Wp[k].data();
+    const T* bk = net.b[k];
+    const T two_u = T(2 * net.u);
+    const int R2 = 2 * R;
+    // vectors are read from and written to the buffers by memcpy-free casts: the buffers are
+    // std::vector<T> of whole vectors (unaligned loads through __builtin_memcpy compile to vmovups)
+    auto load = [](const T* p) {
+        V v;
+        __builtin_memcpy(&v, p, sizeof(V));
+        return v;
+    };
+    auto store = [](T* p, V v) { __builtin_memcpy(p, &v, sizeof(V)); };
+    T* lam = s.lam.data();
+    T* M = s.M.data();
+    T* a = s.a.data();
+    T* best = s.best.data();
+    // rows [W; -W] over x_k, constants [b; -b] + [eps; eps]
+    for (int r = 0; r < R; ++r) {
+        const int j = s.rows[r];
+        const T* Wj = Wk + size_t(j) * pk;
+        for (int m = 0; m < pk; ++m) {
+            lam[size_t(r) * pk + m] = Wj[m];
+            lam[size_t(R + r) * pk + m] = -Wj[m];
+        }
+        a[r] = bk[j] + s.eps[j];
+        a[R + r] = -bk[j] + s.eps[j];
+    }
+    for (int r = 0; r < R2; ++r) best[r] = std::numeric_limits<T>::infinity();
+    const V zero = V{};
+    for (int i = k - 1; i >= 0; --i) {
+        // lam (R2, n_out_i) over x_{i+1} = relu(z_i): relax, concretise on x_{i+1}'s box, substitute z_i
+        const int n_out = net.dims[i + 1], n_in = net.dims[i];
+        const int po = padded<T>(n_out), pi = padded<T>(n_in);
+        const bool concretise = i + 1 < k;
+        const bool relu = net.relu[i] != 0;
+        const T* su = s.su[i].data();
+        const T* sl = s.sl[i].data();
+        const T* cn = s.cneg[i].data();
+        const T* cp = s.cpos[i].data();
+        const T* lw = s.lower[i].data();
+        const T* uw = s.upper[i].data();
+        for (int r = 0; r < R2; ++r) {
+            const T* lr = lam + size_t(r) * po;
+            T* Mr = M + size_t(r) * po;
+            V s1 = zero, s2 = zero, c1 = zero, c2 = zero;
+            for (int j = 0; j < po; j += VL) {
+                const V l = load(lr + j);
+                const V P = (l < 0) ? zero : l;  // clamp(min=0)
+                const V N = (l > 0) ? zero : l;  // clamp(max=0)
+                s1 += N * load(cn + j);
+                s2 += P * load(cp + j);
+                if (concretise) {
+                    c1 += N * load(lw + j);
+                    c2 += P * load(uw + j);
+                }
+                store(Mr + j, relu ? P * load(su + j) + N * load(sl + j) : l);
+            }
+            const T ar = a[r], t1 = hsum<T>(s1), t2 = hsum<T>(s2);
+            if (concretise) best[r] = keep_best(best[r], hsum<T>(c1), hsum<T>(c2), ar, two_u, net.sound);
+            T an = ar + t1 + t2;
+            if (net.sound) an = an + two_u * (absval(ar) + absval(t1) + absval(t2));
+            a[r] = an;
+        }
+        // lam = M W_i: (R2, n_in)
+        const T* Wi = net.Wp[i].data();
+        for (int r = 0; r < R2; ++r) {
+            T* out = lam + size_t(r) * pi;
+            gemv<T>(M + size_t(r) * po, n_out, Wi, pi, pi / VL, out);
+            for (int m = n_in; m < pi; ++m) out[m] = 0;  // an infinite M times a padding 0 is NaN: keep 0
+        }
+    }
+    // concretise on the input box
+    const int n0 = net.dims[0], p0 = padded<T>(n0);
+    const T* lw = s.in_lower.data();
+    const T* uw = s.in_upper.data();
+    for (int r = 0; r < R2; ++r) {
+        const T* lr = lam + size_t(r) * p0;
+        V c1 = zero, c2 = zero;
+        for (int m = 0; m < p0; m += VL) {
+            const V l = load(lr + m);
+            c1 += ((l > 0) ? zero : l) * load(lw + m);
+            c2 += ((l < 0) ? zero : l) * load(uw + m);
+        }
+        best[r] = keep_best(best[r], hsum<T>(c1), hsum<T>(c2), a[r], two_u, net.sound);
+    }
+    if (keep_linear) {
+        for (int r = 0; r < R2; ++r)
+            std::memcpy(net.lin_A + (box * R2 + r) * size_t(n0), lam + size_t(r) * p0, sizeof(T) * n0);
+        std::memcpy(net.lin_a + box * size_t(R2), a, sizeof(T) * R2);
+    }
+}
+
+template <typename T>
+void box_vectors(const T* xl, const T* xh, int n, double rel, double ab, bool sound, T* lower, T* upper) {
+    for (int j = 0; j < n; ++j) {
+        const T c = (xl[j] + xh[j]) / 2;
+        T w = (xh[j] - xl[j]) / 2;
+        if (sound) w = w + T(rel) * tmax(absval(xl[j]), absval(xh[j])) + T(ab);
+        lower[j] = c - w;
+        upper[j] = c + w;
+    }
+}
+
+template <typename T>
+void run_boxes(const Net<T>& net, int64_t begin, int64_t end) {
+    const int L = net.L;
+    int width = 0;
+    for (int k = 0; k <= L; ++k) width = std::max(width, int(net.dims[k]));
+    Scratch<T> s;
+    const int pw = padded<T>(width);
+    for (auto* v : {&s.zl, &s.zh, &s.su, &s.tu, &s.sl, &s.lower, &s.upper, &s.cneg, &s.cpos}) {
+        v->resize(L);
+        for (int k = 0; k < L; ++k) (*v)[k].assign(padded<T>(net.dims[k + 1]), T(0));  // the padding stays 0
+    }
+    for (auto* v : {&s.xl, &s.xh, &s.il, &s.ih, &s.mag, &s.eps, &s.izl, &s.izh, &s.imag, &s.in_lower, &s.in_upper})
+        v->assign(pw, T(0));
+    s.lam.assign(size_t(2) * width * pw + lanes<T>(), T(0));
+    s.M.assign(size_t(2) * width * pw + lanes<T>(), T(0));
+    s.a.assign(size_t(2) * width, T(0));
+    s.best.assign(size_t(2) * width, T(0));
+    s.work.assign(size_t(6) * pw, T(0));
+    s.rows.assign(width, 0);
+    const int n0 = net.dims[0];
+    const T u = T(net.u);
+    for (int64_t bx = begin; bx < end; ++bx) {
+        for (int i = 0; i < n0; ++i) {
+            s.xl[i] = s.il[i] = net.lo[bx * n0 + i];
+            s.xh[i] = s.ih[i] = net.hi[bx * n0 + i];
+        }
+        box_vectors(s.xl.data(), s.xh.data(), n0, net.in_box_rel, net.in_box_abs, net.sound, s.in_lower.data(),
+                    s.in_upper.data());
+        bool tightened = false;
+        for (int k = 0; k < L; ++k) {
+            const int n_in = net.dims[k], n_out = net.dims[k + 1];
+            const Coef& cf = net.coef[k];
+            const bool relu = net.relu[k] != 0, last = k == L - 1;
+            T* zl = s.zl[k].data();
+            T* zh = s.zh[k].data();
+            affine_interval(net.WTp[k].data(), net.AWTp[k].data(), net.b[k], n_in, n_out, s.xl.data(), s.xh.data(),
+                            T(cf.layer_rel), T(cf.layer_abs), net.sound, s.work.data(), s.mag.data(), zl, zh);
+            for (int j = 0; j < n_out; ++j)  // net_abs > 0 exactly when the layer is evaluated (and sound)
+                s.eps[j] = cf.net_abs > 0 ? T(cf.net_rel) * s.mag[j] + T(cf.net_abs) : T(0);
+            if (tightened) {  // plain interval propagation alongside (the same box until a chain tightened one)
+                affine_interval(net.WTp[k].data(), net.AWTp[k].data(), net.b[k], n_in, n_out, s.il.data(),
+                                s.ih.data(), T(cf.layer_rel), T(cf.layer_abs), net.sound, s.work.data(),
+                                s.imag.data(), s.izl.data(), s.izh.data());
+                for (int j = 0; j < n_out; ++j) {
+                    zl[j] = tmax(zl[j], s.izl[j]);
+                    zh[j] = tmin(zh[j], s.izh[j]);
+                }
+            } else {
+                for (int j = 0; j < n_out; ++j) {
+                    s.izl[j] = zl[j];
+                    s.izh[j] = zh[j];
+                }
+            }
+            if (k > 0) {
+                const bool every = last || !relu || net.refine_stable;
+                int R = 0;
+                for (int j = 0; j < n_out; ++j)
+                    if (every || (zl[j] < 0 && zh[j] > 0)) s.rows[R++] = j;
+                if (R > 0) {
+                    tightened = true;
+                    backsubstitute(net, s, k, R, last, bx);
+                    for (int r = 0; r < R; ++r) {
+                        const int j = s.rows[r];
+                        zh[j] = tmin(zh[j], s.best[r]);
+                        zl[j] = tmax(zl[j], -s.best[R + r]);
+                    }
+                }
+            }
+            std::memcpy(net.z_lo[k] + bx * n_out, zl, sizeof(T) * n_out);
+            std::memcpy(net.z_hi[k] + bx * n_out, zh, sizeof(T) * n_out);
+            for (int j = 0; j < n_out; ++j) {
+                s.xl[j] = relu ? (zl[j] < 0 ? T(0) : zl[j]) : zl[j];
+                s.xh[j] = relu ? (zh[j] < 0 ? T(0) : zh[j]) : zh[j];
+                s.il[j] = relu ? (s.izl[j] < 0 ? T(0) : s.izl[j]) : s.izl[j];
+                s.ih[j] = relu ? (s.izh[j] < 0 ? T(0) : s.izh[j]) : s.izh[j];
+            }
+            if (last) break;
+            // the ReLU's lines, x_{k+1}'s box, the substitution constants (deeppoly.py _relaxation,
+            // _box_vectors, _subst_error, _substitution)
+            T* su = s.su[k].data();
+            T* tu = s.tu[k].data();
+            T* sl = s.sl[k].data();
+            for (int j = 0; j < n_out; ++j) {
+                const T l = zl[j], h = zh[j];
+                if (!relu) {
+                    su[j] = 1;
+                    tu[j] = 0;
+                    sl[j] = 1;
+                    continue;
+                }
+                const bool unstable = l < 0 && h > 0;
+                const T one = l >= 0 ? T(1) : T(0);
+                if (unstable) {
+                    T a = h / (h - l);
+                    T t;
+                    if (net.sound) {
+                        a = up<T>(a * T(1 + 2 * net.u));
+                        t = up<T>(-a * l * T(1 + net.u));
+                    } else {
+                        t = -a * l;
+                    }
+                    su[j] = a;
+                    tu[j] = t;
+                    sl[j] = h > -l ? T(1) : T(0);
+                } else {
+                    su[j] = one;
+                    tu[j] = 0;
+                    sl[j] = one;
+                }
+            }
+            box_vectors(s.xl.data(), s.xh.data(), n_out, cf.box_rel, cf.box_abs, net.sound, s.lower[k].data(),
+                        s.upper[k].data());
+            T* cn = s.cneg[k].data();
+            T* cp = s.cpos[k].data();
+            const T* bk = net.b[k];
+            for (int j = 0; j < n_out; ++j) {
+                T v = 0;
+                if (net.sound) {
+                    if (relu) {
+                        const T zmax = tmax(absval(zl[j]), absval(zh[j]));
+                        v = (zmax * T(cf.v_zmax) + s.mag[j] * T(cf.v_mag) + s.eps[j] * T(cf.v_eps)) * T(cf.v_up);
+                    } else {
+                        v = (s.mag[j] * T(cf.v_mag) + s.eps[j]) * T(cf.v_up);
+                    }
+                    v = v + T(cf.v_tiny2);
+                }
+                if (relu) {
+                    cn[j] = sl[j] * (bk[j] - v);
+                    cp[j] = su[j] * (bk[j] + v) + tu[j];
+                } else {
+                    cn[j] = bk[j] - v;
+                    cp[j] = bk[j] + v;
+                }
+            }
+            (void)u;
+        }
+    }
+}
+
+template <typename T>
+int run(Net<T>& net, int threads) {
+    if (net.B <= 0) return 0;
+    net.Wp.resize(net.L);
+    net.WTp.resize(net.L);
+    net.AWTp.resize(net.L);
+    for (int k = 0; k < net.L; ++k) {
+        const int n_in = net.dims[k], n_out = net.dims[k + 1], p = padded<T>(n_in);
+        net.Wp[k].assign(size_t(n_out) * p, T(0));
+        for (int j = 0; j < n_out; ++j)
+            std::memcpy(net.Wp[k].data() + size_t(j) * p, net.W[k] + size_t(j) * n_in, sizeof(T) * n_in);
+        const int po = padded<T>(n_out);
+        net.WTp[k].assign(size_t(n_in) * po, T(0));
+        net.AWTp[k].assign(size_t(n_in) * po, T(0));
+        for (int j = 0; j < n_out; ++j)
+            for (int i = 0; i < n_in; ++i) {
+                const T w = net.W[k][size_t(j) * n_in + i];
+                net.WTp[k][size_t(i) * po + j] = w;
+                net.AWTp[k][size_t(i) * po + j] = absval(w);
+            }
+    }
+    threads = int(std::max<int64_t>(1, std::min<int64_t>(threads, net.B / 64)));
+    if (threads == 1) {
+        run_boxes(net, 0, net.B);
+        return 0;
+    }
+    std::vector<std::thread> pool;
+    const int64_t per = (net.B + threads - 1) / threads;
+    for (int w = 1; w < threads; ++w) {
+        const int64_t a = w * per, e = std::min(net.B, a + per);
+        if (a < e) pool.emplace_back(run_boxes<T>, std::cref(net), a, e);
+    }
+    run_boxes(net, 0, std::min(net.B, per));
+    for (auto& th : pool) th.join();
+    return 0;
+}
+
+template <typename T>
+int entry(int64_t B, int32_t L, const int32_t* dims, const int32_t* relu, const T* const* W, const T* const* b,
+          const double* coef, const double* scalars, const T* lo, const T* hi, T* const* z_lo, T* const* z_hi,
+          T* lin_A, T* lin_a, int32_t flags, int32_t threads) {
+    // coef: 11 doubles per layer (Coef's fields in order); scalars: in_box_rel, in_box_abs, u
+    Net<T> net{B, L, dims, relu, W, b, reinterpret_cast<const Coef*>(coef), scalars[0], scalars[1], scalars[2],
+               (flags & 1) != 0, (flags & 2) != 0, lo, hi, z_lo, z_hi, lin_A, lin_a, {}, {}, {}};
+    return run(net, threads);
+}
+
+}  // namespace
+
+static_assert(sizeof(Coef) == 11 * sizeof(double), "Coef is 11 doubles");
+
+extern "C" {
+
+int reach_deeppoly_f32(int64_t B, int32_t L, const int32_t* dims, const int32_t* relu, const float* const* W,
+                       const float* const* b, const double* coef, const double* scalars, const float* lo,
+                       const float* hi, float* const* z_lo, float* const* z_hi, float* lin_A, float* lin_a,
+                       int32_t flags, int32_t threads) {
+    return entry<float>(B, L, dims, relu, W, b, coef, scalars, lo, hi, z_lo, z_hi, lin_A, lin_a, flags, threads);
+}
+
+int reach_deeppoly_f64(int64_t B, int32_t L, const int32_t* dims, const int32_t* relu, const double* const* W,
+                       const double* const* b, const double* coef, const double* scalars, const double* lo,
+                       const double* hi, double* const* z_lo, double* const* z_hi, double* lin_A, double* lin_a,
+                       int32_t flags, int32_t threads) {
+    return entry<double>(B, L, dims, relu, W, b, coef, scalars, lo, hi, z_lo, z_hi, lin_A, lin_a, flags, threads);
+}
+}
