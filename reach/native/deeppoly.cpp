@@ -75,34 +75,51 @@ inline void vstore(T* p, typename BitsOf<T>::V v) {
     __builtin_memcpy(p, &v, sizeof(v));
 }
 
-// out[0 .. NC vectors) = sum_j m[j] A[j][0 .. NC vectors), A's rows `stride` apart: NC
-// accumulators held in registers, the sum over j in order.
-template <typename T, int NC>
-inline void gemv_block(const T* m, int n, const T* A, size_t stride, T* out) {
+// out_s[0 .. NC vectors) = sum over j in `cols` of m_s[j] A[j][0 .. NC vectors) for the ROWS rows
+// m_0, m_1 (ms, `mstride` apart), A's rows `stride` apart: ROWS NC accumulators held in
+// registers, each sum over the columns in order. A column left out of `cols` is one where every
+// m_s is an exact 0 (a dead neuron's): its terms are exact zeros, which change no sum.
+template <typename T, int NC, int ROWS>
+inline void gemv_block(const T* ms, size_t mstride, const int* cols, int n, const T* A, size_t stride, T* out,
+                       size_t ostride) {
     typedef typename BitsOf<T>::V V;
     constexpr int VL = lanes<T>();
-    V acc[NC];
-    for (int q = 0; q < NC; ++q) acc[q] = V{};
-    for (int j = 0; j < n; ++j) {
-        const V mj = V{} + m[j];
+    V acc[ROWS][NC];
+    for (int s = 0; s < ROWS; ++s)
+        for (int q = 0; q < NC; ++q) acc[s][q] = V{};
+    for (int jj = 0; jj < n; ++jj) {
+        const int j = cols[jj];
         const T* row = A + size_t(j) * stride;
-        for (int q = 0; q < NC; ++q) acc[q] += mj * vload<T>(row + q * VL);
+        V mj[ROWS];
+        for (int s = 0; s < ROWS; ++s) mj[s] = V{} + ms[s * mstride + j];
+        for (int q = 0; q < NC; ++q) {
+            const V w = vload<T>(row + q * VL);
+            for (int s = 0; s < ROWS; ++s) acc[s][q] += mj[s] * w;
+        }
     }
-    for (int q = 0; q < NC; ++q) vstore<T>(out + q * VL, acc[q]);
+    for (int s = 0; s < ROWS; ++s)
+        for (int q = 0; q < NC; ++q) vstore<T>(out + s * ostride + q * VL, acc[s][q]);
 }
 
-// out (chunks vectors) = m (n) times A (n rows of `stride`), in blocks of at most 4 vectors
-template <typename T>
-inline void gemv(const T* m, int n, const T* A, size_t stride, int chunks, T* out) {
+// rows (ROWS of them) times A over `cols`, `chunks` vectors of output, in blocks of at most 4
+template <typename T, int ROWS>
+inline void gemv_rows(const T* ms, size_t mstride, const int* cols, int n, const T* A, size_t stride, int chunks,
+                      T* out, size_t ostride) {
     constexpr int VL = lanes<T>();
     int c = 0;
-    for (; c + 4 <= chunks; c += 4) gemv_block<T, 4>(m, n, A + c * VL, stride, out + c * VL);
+    for (; c + 4 <= chunks; c += 4) gemv_block<T, 4, ROWS>(ms, mstride, cols, n, A + c * VL, stride, out + c * VL, ostride);
     switch (chunks - c) {
-        case 3: gemv_block<T, 3>(m, n, A + c * VL, stride, out + c * VL); break;
-        case 2: gemv_block<T, 2>(m, n, A + c * VL, stride, out + c * VL); break;
-        case 1: gemv_block<T, 1>(m, n, A + c * VL, stride, out + c * VL); break;
+        case 3: gemv_block<T, 3, ROWS>(ms, mstride, cols, n, A + c * VL, stride, out + c * VL, ostride); break;
+        case 2: gemv_block<T, 2, ROWS>(ms, mstride, cols, n, A + c * VL, stride, out + c * VL, ostride); break;
+        case 1: gemv_block<T, 1, ROWS>(ms, mstride, cols, n, A + c * VL, stride, out + c * VL, ostride); break;
         default: break;
     }
+}
+
+// out (chunks vectors) = m (over `cols`) times A
+template <typename T>
+inline void gemv(const T* m, const int* cols, int n, const T* A, size_t stride, int chunks, T* out) {
+    gemv_rows<T, 1>(m, 0, cols, n, A, stride, chunks, out, 0);
 }
 
 // nextafter toward +inf / -inf exactly as torch.nextafter
@@ -177,12 +194,15 @@ struct Scratch {
     std::vector<std::vector<T>> zl, zh, su, tu, sl, lower, upper, cneg, cpos;
     std::vector<T> xl, xh, il, ih, mag, eps, izl, izh, imag, in_lower, in_upper;
     std::vector<T> lam, M, a, best, work;
-    std::vector<int> rows;
+    std::vector<int> rows, iota;
+    std::vector<std::vector<int>> live;  // per layer: the neurons not dead in this box (M's nonzero columns)
+    std::vector<int> n_live;
+    int& n_live_of(int k) { return n_live[k]; }
 };
 
 template <typename T>
 void affine_interval(const T* WT, const T* AWT, const T* b, int n_in, int n_out, const T* xl, const T* xh, T rel,
-                     T ab, bool sound, T* work, T* mag, T* zl, T* zh) {
+                     T ab, bool sound, T* work, const int* iota, T* mag, T* zl, T* zh) {
     // mag = |W| max(|xl|, |xh|) + |b|; z = [W c + b -+ |W| r] -+ (rel mag + ab), outward. WT and
     // AWT are W and |W| transposed, (n_in, padded(n_out)) with zero padding: each sum runs over
     // the inputs in order, one lane per output neuron. `work`: 3 n_in + 3 padded(n_out) scratch.
@@ -198,9 +218,9 @@ void affine_interval(const T* WT, const T* AWT, const T* b, int n_in, int n_out,
         r[i] = (xh[i] - xl[i]) / 2;
         mx[i] = tmax(absval(xl[i]), absval(xh[i]));
     }
-    gemv<T>(c, n_in, WT, po, chunks, zc);
-    gemv<T>(r, n_in, AWT, po, chunks, zr);
-    gemv<T>(mx, n_in, AWT, po, chunks, mm);
+    gemv<T>(c, iota, n_in, WT, po, chunks, zc);
+    gemv<T>(r, iota, n_in, AWT, po, chunks, zr);
+    gemv<T>(mx, iota, n_in, AWT, po, chunks, mm);
     for (int j = 0; j < n_out; ++j) {
         const T centre = zc[j] + b[j];
         const T m = mm[j] + absval(b[j]);
@@ -293,13 +313,16 @@ void backsubstitute(const Net<T>& net, Scratch<T>& s, int k, int R, bool keep_li
             if (net.sound) an = an + two_u * (absval(ar) + absval(t1) + absval(t2));
             a[r] = an;
         }
-        // lam = M W_i: (R2, n_in)
+        // lam = M W_i: (R2, n_in), two rows at a time (sharing W's loads), over the live columns
         const T* Wi = net.Wp[i].data();
-        for (int r = 0; r < R2; ++r) {
-            T* out = lam + size_t(r) * pi;
-            gemv<T>(M + size_t(r) * po, n_out, Wi, pi, pi / VL, out);
-            for (int m = n_in; m < pi; ++m) out[m] = 0;  // an infinite M times a padding 0 is NaN: keep 0
-        }
+        const int* cols = s.live[i].data();
+        const int n_cols = s.n_live[i];
+        int r = 0;
+        for (; r + 2 <= R2; r += 2)
+            gemv_rows<T, 2>(M + size_t(r) * po, po, cols, n_cols, Wi, pi, pi / VL, lam + size_t(r) * pi, pi);
+        if (r < R2) gemv_rows<T, 1>(M + size_t(r) * po, po, cols, n_cols, Wi, pi, pi / VL, lam + size_t(r) * pi, pi);
+        for (r = 0; r < R2; ++r)  // an infinite M times a padding 0 is NaN: keep the padding 0
+            for (int m = n_in; m < pi; ++m) lam[size_t(r) * pi + m] = 0;
     }
     // concretise on the input box
     const int n0 = net.dims[0], p0 = padded<T>(n0);
@@ -352,6 +375,11 @@ void run_boxes(const Net<T>& net, int64_t begin, int64_t end) {
     s.best.assign(size_t(2) * width, T(0));
     s.work.assign(size_t(6) * pw, T(0));
     s.rows.assign(width, 0);
+    s.iota.resize(width);
+    for (int i = 0; i < width; ++i) s.iota[i] = i;
+    s.live.resize(L);
+    for (int k = 0; k < L; ++k) s.live[k].assign(net.dims[k + 1], 0);
+    s.n_live.assign(L, 0);
     const int n0 = net.dims[0];
     const T u = T(net.u);
     for (int64_t bx = begin; bx < end; ++bx) {
@@ -369,13 +397,13 @@ void run_boxes(const Net<T>& net, int64_t begin, int64_t end) {
             T* zl = s.zl[k].data();
             T* zh = s.zh[k].data();
             affine_interval(net.WTp[k].data(), net.AWTp[k].data(), net.b[k], n_in, n_out, s.xl.data(), s.xh.data(),
-                            T(cf.layer_rel), T(cf.layer_abs), net.sound, s.work.data(), s.mag.data(), zl, zh);
+                            T(cf.layer_rel), T(cf.layer_abs), net.sound, s.work.data(), s.iota.data(), s.mag.data(), zl, zh);
             for (int j = 0; j < n_out; ++j)  // net_abs > 0 exactly when the layer is evaluated (and sound)
                 s.eps[j] = cf.net_abs > 0 ? T(cf.net_rel) * s.mag[j] + T(cf.net_abs) : T(0);
             if (tightened) {  // plain interval propagation alongside (the same box until a chain tightened one)
                 affine_interval(net.WTp[k].data(), net.AWTp[k].data(), net.b[k], n_in, n_out, s.il.data(),
                                 s.ih.data(), T(cf.layer_rel), T(cf.layer_abs), net.sound, s.work.data(),
-                                s.imag.data(), s.izl.data(), s.izh.data());
+                                s.iota.data(), s.imag.data(), s.izl.data(), s.izh.data());
                 for (int j = 0; j < n_out; ++j) {
                     zl[j] = tmax(zl[j], s.izl[j]);
                     zh[j] = tmin(zh[j], s.izh[j]);
@@ -415,12 +443,14 @@ void run_boxes(const Net<T>& net, int64_t begin, int64_t end) {
             T* su = s.su[k].data();
             T* tu = s.tu[k].data();
             T* sl = s.sl[k].data();
+            int n_live = 0;
             for (int j = 0; j < n_out; ++j) {
                 const T l = zl[j], h = zh[j];
                 if (!relu) {
                     su[j] = 1;
                     tu[j] = 0;
                     sl[j] = 1;
+                    s.live[k][n_live++] = j;
                     continue;
                 }
                 const bool unstable = l < 0 && h > 0;
@@ -442,7 +472,9 @@ void run_boxes(const Net<T>& net, int64_t begin, int64_t end) {
                     tu[j] = 0;
                     sl[j] = one;
                 }
+                if (su[j] != 0 || sl[j] != 0) s.live[k][n_live++] = j;
             }
+            s.n_live_of(k) = n_live;
             box_vectors(s.xl.data(), s.xh.data(), n_out, cf.box_rel, cf.box_abs, net.sound, s.lower[k].data(),
                         s.upper[k].data());
             T* cn = s.cneg[k].data();
