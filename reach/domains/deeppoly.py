@@ -48,7 +48,7 @@ from ..rounding import gamma
 from .base import Domain, LayerBounds, Result, interval_relu
 from .interval import interval_affine
 
-__all__ = ["DeepPoly", "LinearBounds", "ReluRelaxation", "BoxVectors", "Substitution", "AbstractLayer"]
+__all__ = ["DeepPoly", "NativeDeepPoly", "LinearBounds", "ReluRelaxation", "BoxVectors", "Substitution", "AbstractLayer"]
 
 
 @dataclass
@@ -229,8 +229,8 @@ _NATIVE_STATIC_MAX = 32
 class DeepPoly(Domain):
     """`native=True`: the same computation in reach's C++ kernel (reach/native/deeppoly.cpp, built
     for this CPU at first use), one box at a time with its own unstable neurons, for boxes on the
-    CPU and calls without given bounds, slopes, multipliers, known bounds or branching scores
-    (and with `concretize_every_layer`); anything else runs the torch code."""
+    CPU and calls without given bounds, slopes, multipliers or branching scores (and with
+    `concretize_every_layer`; `known` bounds are taken); anything else runs the torch code."""
 
     name = "deeppoly"
 
@@ -547,7 +547,7 @@ class DeepPoly(Domain):
             _native_static.popitem(last=False)
         return arrays
 
-    def _run_native(self, network: Network, box: Box) -> Result | None:
+    def _run_native(self, network: Network, box: Box, known=None) -> Result | None:
         """`run` in the native kernel, or None where it cannot run (then the torch code does)."""
         global _native_warned
         from .. import native
@@ -572,9 +572,23 @@ class DeepPoly(Domain):
         chained = L > 1  # a one-layer network has no chain: its bounds are interval's, no linear bounds
         lin_A = torch.empty(B, 2 * n_out, lo.shape[1] if chained else 0, dtype=self.dtype)
         lin_a = torch.empty(B, 2 * n_out if chained else 0, dtype=self.dtype)
+        known_lo = known_hi = None
+        keep = []  # the known bounds in this dtype, alive through the call
+        if known is not None:
+            known_lo, known_hi = (ctypes.c_void_p * L)(), (ctypes.c_void_p * L)()
+            for k, kb in enumerate(known[:L]):
+                if kb is None or k == L - 1:
+                    continue
+                g = Box(kb[0].to(lo.device), kb[1].to(lo.device), _check=False).to(self.dtype)  # rounded outward
+                pair = (g.lower.reshape(B, -1).contiguous(), g.upper.reshape(B, -1).contiguous())
+                if pair[0].shape[1] != params[k].n_out:
+                    raise ValueError(f"deeppoly: known[{k}] has {pair[0].shape[1]} neurons, layer {k} has {params[k].n_out}")
+                keep.append(pair)
+                known_lo[k], known_hi[k] = pair[0].data_ptr(), pair[1].data_ptr()
         fn = lib.reach_deeppoly_f32 if self.dtype == torch.float32 else lib.reach_deeppoly_f64
         fn(B, L, dims, relu, W, b, coef, scalars, lo.data_ptr(), hi.data_ptr(), z_lo, z_hi, lin_A.data_ptr(),
-           lin_a.data_ptr(), int(self.sound) | (2 * int(self.refine_stable)), torch.get_num_threads())
+           lin_a.data_ptr(), known_lo, known_hi, int(self.sound) | (2 * int(self.refine_stable)),
+           torch.get_num_threads())
         x_lo, x_hi = interval_relu(*zs[-1]) if params[-1].relu else zs[-1]
         res = Result(self.finish(x_lo, x_hi, batch_shape, empty), zs, Box(lo, hi, _check=False))
         res.extra["linear"] = (LinearBounds(-lin_A[:, n_out:], -lin_a[:, n_out:], lin_A[:, :n_out], lin_a[:, :n_out])
@@ -608,8 +622,8 @@ class DeepPoly(Domain):
         ReLU is exact either way). Where the two would cross (rounding; a wrong `known`), the
         box keeps its own bounds."""
         if (self.native and self.concretize_every_layer and given is None and alpha is None and lagrange is None
-                and known is None and not branching_scores and not output_only and box.lower.device.type == "cpu"):
-            res = self._run_native(network, box)
+                and not branching_scores and not output_only and box.lower.device.type == "cpu"):
+            res = self._run_native(network, box, known)
             if res is not None:
                 return res
         lo, hi, batch_shape, empty = self.prepare(network, box)
@@ -699,3 +713,15 @@ class DeepPoly(Domain):
         if scores is not None:  # collected from layer L-2 down; None where no ReLU
             res.extra["branching_scores"] = scores[::-1] + [None]
         return res
+
+
+class NativeDeepPoly(DeepPoly):
+    """`deeppoly-native`: `DeepPoly(native=True)` under a name of its own, so that everything that
+    takes a domain name (STAR's `refine.domain`, `verify --domain`) can ask for the kernel."""
+
+    name = "deeppoly-native"
+
+    def __init__(self, sound: bool = True, dtype: torch.dtype = torch.float64, refine_stable: bool = False,
+                 concretize_every_layer: bool = True):
+        super().__init__(sound, dtype, refine_stable=refine_stable, concretize_every_layer=concretize_every_layer,
+                         native=True)

@@ -25,7 +25,7 @@ from ..box import Box
 from ..network import LayerParams, Network
 from .base import Domain, LayerBounds, Result, interval_relu
 
-__all__ = ["Interval", "interval_affine", "compile_ok"]
+__all__ = ["Interval", "NativeInterval", "interval_affine", "compile_ok"]
 
 
 def interval_affine(dom: Domain, p: LayerParams, lo: torch.Tensor, hi: torch.Tensor, mag=None) -> LayerBounds:
@@ -180,7 +180,7 @@ class Interval(Domain):
     architecture and dtype compiles for a few seconds; where compilation is refused or fails,
     the eager code runs: `compile_ok()` says why).
     `native=True`: the same computation in reach's C++ kernel (reach.native; built for this CPU
-    on first use, a second or two, cached), for boxes on the CPU; where it cannot run, the
+    on first use, a few seconds, cached), for boxes on the CPU; where it cannot run, the
     compiled or eager code does (`reach.native.unavailable()` says why)."""
 
     name = "interval"
@@ -204,3 +204,13 @@ class Interval(Domain):
         lo, hi, layer_bounds, x_lo, x_hi = done if done is not None else _propagate(self, layers, lo, hi)
         out = self.finish(x_lo, x_hi, batch_shape, empty)
         return Result(out, list(layer_bounds), Box(lo, hi, _check=False))
+
+
+class NativeInterval(Interval):
+    """`interval-native`: `Interval(native=True)` under a name of its own, so that everything that
+    takes a domain name (STAR's `refine.domain`, `verify --domain`) can ask for the kernel."""
+
+    name = "interval-native"
+
+    def __init__(self, sound: bool = True, dtype: torch.dtype = torch.float64, compile: bool = False):
+        super().__init__(sound, dtype, compile=compile, native=True)

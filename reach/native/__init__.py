@@ -148,7 +148,7 @@ def _declare(lib: ctypes.CDLL) -> None:
     for name in ("reach_deeppoly_f32", "reach_deeppoly_f64"):
         fn = getattr(lib, name)
         fn.restype = ctypes.c_int
-        fn.argtypes = [ctypes.c_int64, ctypes.c_int32, P, P, P, P, P, P, P, P, P, P, P, P, ctypes.c_int32,
+        fn.argtypes = [ctypes.c_int64, ctypes.c_int32, P, P, P, P, P, P, P, P, P, P, P, P, P, P, ctypes.c_int32,
                        ctypes.c_int32]
 
 

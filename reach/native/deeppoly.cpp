@@ -183,6 +183,8 @@ struct Net {
     T* const* z_hi;
     T* lin_A;  // (B, 2 n_L, n0): the output chain's final rows (upper rows, then negated lower rows)
     T* lin_a;  // (B, 2 n_L)
+    const T* const* known_lo;  // null, or L entries (B, n_k) each, null where not known: bounds proved before
+    const T* const* known_hi;
     std::vector<std::vector<T>> Wp;  // W[k] with rows padded to padded(n_in) (zeros)
     std::vector<std::vector<T>> WTp;  // W[k] transposed, rows padded to padded(n_out) (zeros)
     std::vector<std::vector<T>> AWTp;  // |W[k]| transposed, the same layout
@@ -414,6 +416,23 @@ void run_boxes(const Net<T>& net, int64_t begin, int64_t end) {
                     s.izh[j] = zh[j];
                 }
             }
+            if (net.known_lo != nullptr && net.known_lo[k] != nullptr && !last) {
+                // bounds proved before for this box (deeppoly.py _intersect_known): intersected in
+                // before the neurons to back-substitute are chosen; where the two would cross,
+                // the box keeps its own. The plain interval chain (il, ih) does not take them.
+                const T* kl = net.known_lo[k] + bx * n_out;
+                const T* kh = net.known_hi[k] + bx * n_out;
+                bool bad = false, changed = false;
+                for (int j = 0; j < n_out; ++j) bad = bad || tmax(zl[j], kl[j]) > tmin(zh[j], kh[j]);
+                if (!bad)
+                    for (int j = 0; j < n_out; ++j) {
+                        const T l = tmax(zl[j], kl[j]), h = tmin(zh[j], kh[j]);
+                        changed = changed || l != zl[j] || h != zh[j];
+                        zl[j] = l;
+                        zh[j] = h;
+                    }
+                tightened = tightened || changed;
+            }
             if (k > 0) {
                 const bool every = last || !relu || net.refine_stable;
                 int R = 0;
@@ -544,10 +563,10 @@ int run(Net<T>& net, int threads) {
 template <typename T>
 int entry(int64_t B, int32_t L, const int32_t* dims, const int32_t* relu, const T* const* W, const T* const* b,
           const double* coef, const double* scalars, const T* lo, const T* hi, T* const* z_lo, T* const* z_hi,
-          T* lin_A, T* lin_a, int32_t flags, int32_t threads) {
+          T* lin_A, T* lin_a, const T* const* known_lo, const T* const* known_hi, int32_t flags, int32_t threads) {
     // coef: 11 doubles per layer (Coef's fields in order); scalars: in_box_rel, in_box_abs, u
     Net<T> net{B, L, dims, relu, W, b, reinterpret_cast<const Coef*>(coef), scalars[0], scalars[1], scalars[2],
-               (flags & 1) != 0, (flags & 2) != 0, lo, hi, z_lo, z_hi, lin_A, lin_a, {}, {}, {}};
+               (flags & 1) != 0, (flags & 2) != 0, lo, hi, z_lo, z_hi, lin_A, lin_a, known_lo, known_hi, {}, {}, {}};
     return run(net, threads);
 }
 
@@ -560,14 +579,17 @@ extern "C" {
 int reach_deeppoly_f32(int64_t B, int32_t L, const int32_t* dims, const int32_t* relu, const float* const* W,
                        const float* const* b, const double* coef, const double* scalars, const float* lo,
                        const float* hi, float* const* z_lo, float* const* z_hi, float* lin_A, float* lin_a,
-                       int32_t flags, int32_t threads) {
-    return entry<float>(B, L, dims, relu, W, b, coef, scalars, lo, hi, z_lo, z_hi, lin_A, lin_a, flags, threads);
+                       const float* const* known_lo, const float* const* known_hi, int32_t flags, int32_t threads) {
+    return entry<float>(B, L, dims, relu, W, b, coef, scalars, lo, hi, z_lo, z_hi, lin_A, lin_a, known_lo, known_hi,
+                        flags, threads);
 }
 
 int reach_deeppoly_f64(int64_t B, int32_t L, const int32_t* dims, const int32_t* relu, const double* const* W,
                        const double* const* b, const double* coef, const double* scalars, const double* lo,
                        const double* hi, double* const* z_lo, double* const* z_hi, double* lin_A, double* lin_a,
-                       int32_t flags, int32_t threads) {
-    return entry<double>(B, L, dims, relu, W, b, coef, scalars, lo, hi, z_lo, z_hi, lin_A, lin_a, flags, threads);
+                       const double* const* known_lo, const double* const* known_hi, int32_t flags,
+                       int32_t threads) {
+    return entry<double>(B, L, dims, relu, W, b, coef, scalars, lo, hi, z_lo, z_hi, lin_A, lin_a, known_lo, known_hi,
+                         flags, threads);
 }
 }

@@ -272,23 +272,49 @@ def test_native_deeppoly_is_sound_on_drawn_networks_and_boxes(case):
 
 @needs_native
 def test_native_deeppoly_leaves_what_it_does_not_compute_to_the_torch_code(monkeypatch):
-    """Given bounds, slopes, multipliers, known bounds, branching scores and output-only calls run
-    the torch code (their results must be the eager ones exactly); plain calls run the kernel."""
+    """Given bounds, branching scores and output-only calls run the torch code (their results must
+    be the eager ones exactly); plain calls and calls with known bounds run the kernel."""
     from reach.domains import deeppoly as deeppoly_module
 
     net = random_network([5, 12, 12, 3], seed=1)
     box = _batch(5, 20, seed=0, scale=0.5)
     calls = []
     real = deeppoly_module.DeepPoly._run_native
-    monkeypatch.setattr(deeppoly_module.DeepPoly, "_run_native", lambda self, n, b: calls.append(1) or real(self, n, b))
+    monkeypatch.setattr(deeppoly_module.DeepPoly, "_run_native", lambda self, n, b, known=None: calls.append(1) or real(self, n, b, known))
     eager, fast = _deeppoly_pair(torch.float64)
     given_bounds = [None, (torch.full((20, 12), -1.0, dtype=torch.float64), torch.full((20, 12), 1.0, dtype=torch.float64)), None]
-    for kw in ({"given": given_bounds}, {"branching_scores": True}, {"output_only": True}, {"known": given_bounds}):
+    for kw in ({"given": given_bounds}, {"branching_scores": True}, {"output_only": True}):
         a, b = eager.run(net, box, **kw), fast.run(net, box, **kw)
         assert torch.equal(a.output.lower, b.output.lower) and torch.equal(a.output.upper, b.output.upper)
     assert calls == []
     fast.run(net, box)
-    assert calls == [1]
+    fast.run(net, box, known=given_bounds)
+    assert calls == [1, 1]
+
+
+@needs_native
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_native_deeppoly_takes_known_bounds_as_the_torch_code_does(dtype):
+    """reach.check's input splitting passes each leaf its parent's hidden bounds (`known`): the
+    kernel intersects them in before choosing the chains' rows, as the torch code does, and a box
+    whose known bounds would cross its own keeps its own."""
+    net = random_network([5, 30, 30, 30, 4], seed=9)
+    parent = _batch(5, 6, seed=4, scale=0.4)
+    lo, hi = parent.lower.repeat_interleave(2, 0), parent.upper.repeat_interleave(2, 0)
+    mid = (lo + hi) / 2
+    hi[0::2, 0], lo[1::2, 0] = mid[0::2, 0], mid[1::2, 0]  # each parent halved along its first input
+    kids = Box(lo, hi)
+    eager, fast = _deeppoly_pair(dtype)
+    pb = eager.run(net, parent).layer_bounds
+    known = [(l.repeat_interleave(2, 0), h.repeat_interleave(2, 0)) for l, h in pb[:-1]] + [None]
+    known[1] = (known[1][0].clone(), known[1][1].clone())
+    known[1][0][3] = known[1][1][3] = 1e6  # box 3: crossing known bounds, ignored for that layer
+    a, b = eager.run(net, kids, known=known), fast.run(net, kids, known=known)
+    plain = fast.run(net, kids)
+    for (al, ah), (bl, bh) in zip(a.layer_bounds, b.layer_bounds):
+        assert _close(al, bl, dtype, 120) and _close(ah, bh, dtype, 120)
+    width = lambda r: (r.output.upper - r.output.lower).sum()  # noqa: E731
+    assert width(b) <= width(plain)
 
 
 def test_native_deeppoly_without_the_library_runs_the_torch_code_and_says_so_once(monkeypatch):

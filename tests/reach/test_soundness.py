@@ -10,7 +10,8 @@ from tests.profiles import examples
 from reach import Box, bounds, get_domain
 from reach.testing import candidate_points, check_sound, network_and_box, random_network
 
-DOMAINS = [("interval", {}), ("zonotope", {}), ("zonotope", {"intersect_interval": True}), ("deeppoly", {})]
+DOMAINS = [("interval", {}), ("zonotope", {}), ("zonotope", {"intersect_interval": True}), ("deeppoly", {}),
+           ("interval-native", {}), ("deeppoly-native", {})]  # the C++ kernels (the torch code where unbuilt)
 UNSOUND_RTOL = 1e-9  # sound=False holds in exact arithmetic: checked against float64 evaluation,
 # with an absolute slack relative to the largest magnitude inside the network (rounding scale)
 
