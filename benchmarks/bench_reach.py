@@ -12,7 +12,8 @@ without per-layer concretisation (CROWN's bound), the reference for width; "alph
 per box (20 Adam steps); "interval/compiled"
 is `Interval(compile=True)` (the same bounds through torch.compile; its compilation happens in
 the warm-up call, outside the timing); "interval/native" is `Interval(native=True)` (the same
-formulas in reach's C++ kernel, reach/native; built at the first call, outside the timing).
+formulas in reach's C++ kernel, reach/native; built at the first call, outside the timing), and
+"deeppoly/native" is `DeepPoly(native=True)`.
 Prints a table and writes JSON.
 """
 
@@ -40,6 +41,7 @@ DOMAINS = [
     ("interval/native", {"native": True}),  # the same formulas in reach's C++ kernel (built before the timing)
     ("zonotope", {}),
     ("deeppoly", {}),
+    ("deeppoly/native", {"native": True}),  # the same bounds in reach's C++ kernel
     ("deeppoly/backsub", {"concretize_every_layer": False}),
     ("alpha-crown", {}),  # DeepPoly's output layer with slopes chosen by 20 Adam steps per box and bound
 ]
@@ -134,10 +136,10 @@ def main(argv=None) -> int:
         "box half-widths": {"15-32-32-5": 0.1, "5-(6x50)-5": 0.05},
         "load average (1, 5, 15 min) at start and end": [list(load_start), list(os.getloadavg())],
     }
-    if "interval/native" in domains:  # where the kernel cannot be built the row is the torch code's: say so
-        meta["interval/native"] = native.unavailable() or "reach's C++ kernel ran"
+    if any(d.endswith("/native") for d in domains):  # where the kernel cannot be built the rows are the torch code's
+        meta["native"] = native.unavailable() or "reach's C++ kernel ran"
         if native.unavailable():
-            print(f"interval/native: {native.unavailable()}; its rows are the torch code's")
+            print(f"native: {native.unavailable()}; the /native rows are the torch code's")
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(args.json).with_suffix(".tmp")
     tmp.write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))

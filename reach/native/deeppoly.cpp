@@ -63,6 +63,36 @@ inline T hsum(typename BitsOf<T>::V v) {  // the lanes' sum, as a tree (any orde
     return w[0];
 }
 
+// The four lanes' sums of a, b, c, d at once, by halving shuffles (any order is covered):
+// out[0..3] = (sum a, sum b, sum c, sum d). GCC before 12 lacks __builtin_shufflevector: there
+// each sum is hsum's tree.
+#if defined(__clang__) || (defined(__GNUC__) && __GNUC__ >= 12)
+inline void hsum4(BitsOf<float>::V a, BitsOf<float>::V b, BitsOf<float>::V c, BitsOf<float>::V d, float* out) {
+    typedef BitsOf<float>::V V;
+    const V ab = __builtin_shufflevector(a, b, 0, 1, 2, 3, 8, 9, 10, 11) + __builtin_shufflevector(a, b, 4, 5, 6, 7, 12, 13, 14, 15);
+    const V cd = __builtin_shufflevector(c, d, 0, 1, 2, 3, 8, 9, 10, 11) + __builtin_shufflevector(c, d, 4, 5, 6, 7, 12, 13, 14, 15);
+    const V q = __builtin_shufflevector(ab, cd, 0, 1, 4, 5, 8, 9, 12, 13) + __builtin_shufflevector(ab, cd, 2, 3, 6, 7, 10, 11, 14, 15);
+    const V r = __builtin_shufflevector(q, q, 0, 2, 4, 6, 0, 2, 4, 6) + __builtin_shufflevector(q, q, 1, 3, 5, 7, 1, 3, 5, 7);
+    for (int t = 0; t < 4; ++t) out[t] = r[t];
+}
+
+inline void hsum4(BitsOf<double>::V a, BitsOf<double>::V b, BitsOf<double>::V c, BitsOf<double>::V d, double* out) {
+    typedef BitsOf<double>::V V;
+    const V ab = __builtin_shufflevector(a, b, 0, 1, 4, 5) + __builtin_shufflevector(a, b, 2, 3, 6, 7);
+    const V cd = __builtin_shufflevector(c, d, 0, 1, 4, 5) + __builtin_shufflevector(c, d, 2, 3, 6, 7);
+    const V r = __builtin_shufflevector(ab, cd, 0, 2, 4, 6) + __builtin_shufflevector(ab, cd, 1, 3, 5, 7);
+    for (int t = 0; t < 4; ++t) out[t] = r[t];
+}
+#else
+template <typename V, typename T>
+inline void hsum4(V a, V b, V c, V d, T* out) {
+    out[0] = hsum<T>(a);
+    out[1] = hsum<T>(b);
+    out[2] = hsum<T>(c);
+    out[3] = hsum<T>(d);
+}
+#endif
+
 template <typename T>
 inline typename BitsOf<T>::V vload(const T* p) {
     typename BitsOf<T>::V v;
@@ -309,8 +339,10 @@ void backsubstitute(const Net<T>& net, Scratch<T>& s, int k, int R, bool keep_li
                 }
                 store(Mr + j, relu ? P * load(su + j) + N * load(sl + j) : l);
             }
-            const T ar = a[r], t1 = hsum<T>(s1), t2 = hsum<T>(s2);
-            if (concretise) best[r] = keep_best(best[r], hsum<T>(c1), hsum<T>(c2), ar, two_u, net.sound);
+            T sums[4];
+            hsum4(s1, s2, c1, c2, sums);
+            const T ar = a[r], t1 = sums[0], t2 = sums[1];
+            if (concretise) best[r] = keep_best(best[r], sums[2], sums[3], ar, two_u, net.sound);
             T an = ar + t1 + t2;
             if (net.sound) an = an + two_u * (absval(ar) + absval(t1) + absval(t2));
             a[r] = an;
