@@ -194,7 +194,7 @@ def main(argv=None) -> int:
                     "file names them) matches, e.g. '256x4'; before --limit or --sample")
     ap.add_argument("--seed", type=int, default=0, help="for --sample and the attacks (default 0)")
     ap.add_argument("--timeout-scale", type=float, default=1.0, help="each instance's limit: listed timeout x F")
-    ap.add_argument("--domain", default="deeppoly")
+    ap.add_argument("--domain", default="deeppoly-native", help="verify's --domain (default deeppoly-native, verify's)")
     ap.add_argument("--split", default="auto", help="verify's --split (default auto)")
     ap.add_argument("--attack", type=int, default=1000, help="random inputs per input box against each unsat")
     ap.add_argument("--threads", type=int, default=1, help="torch threads, as verify's --threads (default 1)")

@@ -320,6 +320,9 @@ class _Falsifier:
 
 
 # ---------------------------------------------------------------------------- check
+RELU_DOMAINS = ("deeppoly", "deeppoly-native")  # the domains ReLU splitting can run (reach.relu_bab's DeepPoly)
+
+
 def check(network: Network, input_box: Box, target: Box | LinearProperty, domain: str = "deeppoly", *,
           split: str = "smear", max_leaves: int = 4096, timeout: float | None = None, batch_size: int | None = None,
           split_dims: Sequence[int] | None = None, attack_samples: int = 64, seed: int = 0,
@@ -371,16 +374,18 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
         raise ValueError(f"check: dtype must be torch.float32 or torch.float64, got {dtype!r}")
     mask = _split_mask(input_box, split_dims)
     if split == "auto":
-        relu_ok = domain == "deeppoly" and sum(hidden_widths(network)) > 0
+        relu_ok = domain in RELU_DOMAINS and sum(hidden_widths(network)) > 0
         split = "relu" if relu_ok and int(mask.sum()) > AUTO_INPUT_DIMS else "smear"
     elif split == "input":
         split = "smear"
     gen = torch.Generator().manual_seed(seed)
     falsifier = _Falsifier(network, prop, input_box, attack_samples, gen)
     if split == "relu":
-        if domain != "deeppoly":
-            raise ValueError(f"check: split='relu' needs domain='deeppoly' (its bounds carry the split constraints), "
-                             f"got {domain!r}")
+        if domain not in RELU_DOMAINS:
+            raise ValueError(f"check: split='relu' needs domain='deeppoly' or 'deeppoly-native' (its bounds carry "
+                             f"the split constraints), got {domain!r}")
+        if domain == "deeppoly-native":  # the kernel for its plain calls; the split-constrained ones run the torch code
+            domain_options = {**domain_options, "native": True}
         verdict, cex, cex_out, stats = check_relu(network, input_box, prop, falsifier, max_leaves=max_leaves,
                                                   max_frontier=max_frontier, timeout=timeout, batch_size=batch_size,
                                                   t0=t0, dtype=dtype, **domain_options)

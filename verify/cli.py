@@ -677,7 +677,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--result", help="write the VNN-COMP result file here")
     vnnlib_opts(q)
     q.add_argument("--verbose", action="store_true", help="print statistics to stderr")
-    common(q)
+    common(q, default="deeppoly-native")
     q.set_defaults(fn=cmd_vnnlib)
 
     q = sub.add_parser("batch", help="decide every instance of a VNN-COMP instances.csv in one process")
@@ -691,7 +691,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="each instance's limit is its listed timeout times F (default 1)")
     q.add_argument("--no-progress", action="store_true", help="no progress line on stderr")
     vnnlib_opts(q)
-    common(q)
+    common(q, default="deeppoly-native")
     q.set_defaults(fn=cmd_batch)
 
     q = sub.add_parser("soundness", help="property-based search for unsound bounds (reach.testing)")

@@ -57,7 +57,7 @@ BAD_INPUT = (InstanceError, NetworkFormatError, VnnlibError, OSError)
 class Options:
     """How `decide` searches (docs/verify.md, "ONNX and VNN-LIB")."""
 
-    domain: str = "deeppoly"
+    domain: str = "deeppoly-native"  # DeepPoly in reach's C++ kernel (the torch code where it cannot be built)
     split: str = "auto"  # reach.bab.CHECK_SPLITS: an input heuristic, "relu" or "auto"
     max_leaves: int = 1_000_000  # leaves (input splitting) or subdomains (relu) per input box
     attack_share: float = 0.2  # share of each box's time for the falsification-minded second run
@@ -67,9 +67,9 @@ class Options:
             raise ValueError(reach.DOMAINS.unknown(self.domain))
         if self.split not in CHECK_SPLITS:
             raise ValueError(f"unknown split {self.split!r}; choose one of {', '.join(CHECK_SPLITS)}")
-        if self.split == "relu" and self.domain != "deeppoly":
-            raise ValueError(f"--split relu needs --domain deeppoly (its bounds carry the split constraints), "
-                             f"got {self.domain}")
+        if self.split == "relu" and self.domain not in ("deeppoly", "deeppoly-native"):
+            raise ValueError(f"--split relu needs --domain deeppoly or deeppoly-native (their bounds carry the split "
+                             f"constraints), got {self.domain}")
         if not 0.0 <= self.attack_share <= 1.0 or self.max_leaves < 1:
             raise ValueError(f"attack_share must be in [0, 1] and max_leaves >= 1, got {self.attack_share} and "
                              f"{self.max_leaves}")

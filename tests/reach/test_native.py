@@ -336,3 +336,27 @@ def test_native_deeppoly_without_the_library_runs_the_torch_code_and_says_so_onc
     assert len(said) == 1 and "REACH_NATIVE" in said[0]
     with pytest.raises(TypeError, match="native must be True or False"):
         get_domain("deeppoly", native="yes")
+
+
+@pytest.mark.parametrize("split", ["smear", "relu", "auto"])
+def test_check_with_deeppoly_native_agrees_with_the_exact_reference(split):
+    """reach.check with `deeppoly-native` (verify's default domain): input splitting runs the kernel
+    with inherited bounds, ReLU splitting runs DeepPoly(native=True), whose split-constrained calls
+    are the torch code's; verdicts against the exact MILP bounds."""
+    import numpy as np
+
+    import reach
+    from reach.property import LinearProperty
+
+    for widths, radius in (([3, 8, 8, 1], 0.5), ([12, 10, 10, 1], 0.2)):
+        net = random_network(widths, seed=sum(widths))
+        c = torch.from_numpy(np.random.default_rng(1).standard_normal(widths[0]))
+        box = Box(c - radius, c + radius)
+        ex = reach.exact_bounds(net, box, bigm="deeppoly")
+        lo, hi = float(ex.lower[0]), float(ex.upper[0])
+        A = torch.zeros(1, 1, dtype=torch.float64)
+        A[0, 0] = -1.0
+        for t, want in ((hi + 0.05 * (hi - lo), "holds"), (hi - 0.2 * (hi - lo), "violated")):
+            prop = LinearProperty([(A, torch.tensor([-t], dtype=torch.float64))])
+            r = reach.check(net, box, prop, "deeppoly-native", split=split, max_leaves=20_000)
+            assert r.verdict == want, (widths, split, r.stats)
