@@ -36,6 +36,7 @@ from pathlib import Path
 __all__ = ["library", "unavailable", "FLAGS", "SOURCES", "cache_dir"]
 
 SOURCES = (Path(__file__).with_name("interval.cpp"), Path(__file__).with_name("deeppoly.cpp"))
+HEADERS = (Path(__file__).with_name("parallel.h"),)  # included by the sources: part of the cache key
 FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-pthread", "-ffp-contract=fast", "-fno-fast-math")
 _ARCH_FLAGS = ("-march=native",)  # dropped, with a second try, where the compiler rejects it
 _VERSION = 1  # reach_native_version() of the library this code expects
@@ -88,7 +89,7 @@ def _build(cxx: str, version: str) -> tuple[Path | None, str | None]:
     bad = _private_dir(folder)
     if bad is not None:
         return None, bad
-    sources = b"".join(p.read_bytes() for p in SOURCES)
+    sources = b"".join(p.read_bytes() for p in (*SOURCES, *HEADERS))
     errors = []
     for arch in (_ARCH_FLAGS, ()):
         flags = (*FLAGS, *arch)

@@ -27,6 +27,8 @@
 #include <thread>
 #include <vector>
 
+#include "parallel.h"
+
 namespace {
 
 template <typename T>
@@ -391,7 +393,7 @@ void box_vectors(const T* xl, const T* xh, int n, double rel, double ab, bool so
 }
 
 template <typename T>
-void run_boxes(const Net<T>& net, int64_t begin, int64_t end) {
+void run_boxes(const Net<T>& net, reach_native::Chunks& next) {
     const int L = net.L;
     int width = 0;
     for (int k = 0; k <= L; ++k) width = std::max(width, int(net.dims[k]));
@@ -416,6 +418,8 @@ void run_boxes(const Net<T>& net, int64_t begin, int64_t end) {
     s.n_live.assign(L, 0);
     const int n0 = net.dims[0];
     const T u = T(net.u);
+    int64_t begin, end;
+    while (next(begin, end))
     for (int64_t bx = begin; bx < end; ++bx) {
         for (int i = 0; i < n0; ++i) {
             s.xl[i] = s.il[i] = net.lo[bx * n0 + i];
@@ -577,18 +581,7 @@ int run(Net<T>& net, int threads) {
             }
     }
     threads = int(std::max<int64_t>(1, std::min<int64_t>(threads, net.B / 64)));
-    if (threads == 1) {
-        run_boxes(net, 0, net.B);
-        return 0;
-    }
-    std::vector<std::thread> pool;
-    const int64_t per = (net.B + threads - 1) / threads;
-    for (int w = 1; w < threads; ++w) {
-        const int64_t a = w * per, e = std::min(net.B, a + per);
-        if (a < e) pool.emplace_back(run_boxes<T>, std::cref(net), a, e);
-    }
-    run_boxes(net, 0, std::min(net.B, per));
-    for (auto& th : pool) th.join();
+    reach_native::share(net.B, 32, threads, [&](reach_native::Chunks& next) { run_boxes(net, next); });
     return 0;
 }
 

@@ -26,6 +26,8 @@
 #include <thread>
 #include <vector>
 
+#include "parallel.h"
+
 namespace {
 
 // One vector of boxes: 8 float32 or 4 float64 lanes (GCC / clang vector extensions; lowered to
@@ -94,7 +96,7 @@ struct Net {
 };
 
 template <typename T>
-void run_tiles(const Net<T>& net, int64_t tile_begin, int64_t tile_end) {
+void run_tiles(const Net<T>& net, reach_native::Chunks& next) {
     typedef Kernel<T> K;
     typedef typename K::V V;
     constexpr int TILE = K::TILE;
@@ -115,6 +117,8 @@ void run_tiles(const Net<T>& net, int64_t tile_begin, int64_t tile_end) {
     const V t32 = K::splat(T(std::numeric_limits<float>::min()));
     const V zero = V{};
     const int n0 = net.dims[0];
+    int64_t tile_begin, tile_end;
+    while (next(tile_begin, tile_end))
     for (int64_t tile = tile_begin; tile < tile_end; ++tile) {
         const int64_t b0 = tile * TILE;
         const int nb = int(std::min<int64_t>(TILE, net.B - b0));
@@ -212,18 +216,7 @@ int run(Net<T>& net, int threads) {
     constexpr int TILE = Kernel<T>::TILE;
     const int64_t tiles = (net.B + TILE - 1) / TILE;
     threads = int(std::max<int64_t>(1, std::min<int64_t>(threads, tiles / 64)));  // 512 boxes a thread at least
-    if (threads == 1) {
-        run_tiles(net, 0, tiles);
-        return 0;
-    }
-    std::vector<std::thread> pool;
-    const int64_t per = (tiles + threads - 1) / threads;
-    for (int w = 1; w < threads; ++w) {
-        const int64_t a = w * per, e = std::min(tiles, a + per);
-        if (a < e) pool.emplace_back(run_tiles<T>, std::cref(net), a, e);
-    }
-    run_tiles(net, 0, std::min(tiles, per));
-    for (auto& th : pool) th.join();
+    reach_native::share(tiles, 16, threads, [&](reach_native::Chunks& next) { run_tiles(net, next); });
     return 0;
 }
 
