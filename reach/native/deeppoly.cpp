@@ -37,11 +37,13 @@ template <>
 struct BitsOf<float> {
     typedef int32_t I;
     typedef float V __attribute__((vector_size(32)));
+    typedef int32_t IV __attribute__((vector_size(32)));
 };
 template <>
 struct BitsOf<double> {
     typedef int64_t I;
     typedef double V __attribute__((vector_size(32)));
+    typedef int64_t IV __attribute__((vector_size(32)));
 };
 
 // Rows and per-neuron vectors are stored padded with zeros to a whole number of vectors, so the
@@ -148,11 +150,6 @@ inline void gemv_rows(const T* ms, size_t mstride, const int* cols, int n, const
     }
 }
 
-// out (chunks vectors) = m (over `cols`) times A
-template <typename T>
-inline void gemv(const T* m, const int* cols, int n, const T* A, size_t stride, int chunks, T* out) {
-    gemv_rows<T, 1>(m, 0, cols, n, A, stride, chunks, out, 0);
-}
 
 // nextafter toward +inf / -inf exactly as torch.nextafter
 template <typename T>
@@ -220,6 +217,7 @@ struct Net {
     std::vector<std::vector<T>> Wp;  // W[k] with rows padded to padded(n_in) (zeros)
     std::vector<std::vector<T>> WTp;  // W[k] transposed, rows padded to padded(n_out) (zeros)
     std::vector<std::vector<T>> AWTp;  // |W[k]| transposed, the same layout
+    std::vector<std::vector<T>> bp, abp;  // b[k] and |b[k]| padded to padded(n_out) (zeros)
 };
 
 template <typename T>
@@ -228,19 +226,73 @@ struct Scratch {
     std::vector<std::vector<T>> zl, zh, su, tu, sl, lower, upper, cneg, cpos;
     std::vector<T> xl, xh, il, ih, mag, eps, izl, izh, imag, in_lower, in_upper;
     std::vector<T> lam, M, a, best, work;
-    std::vector<int> rows, iota;
+    std::vector<int> rows;
     std::vector<std::vector<int>> live;  // per layer: the neurons not dead in this box (M's nonzero columns)
     std::vector<int> n_live;
     int& n_live_of(int k) { return n_live[k]; }
 };
 
+// Vector forms of up, down and |x| (one lane per neuron), exactly the scalar ones.
 template <typename T>
-void affine_interval(const T* WT, const T* AWT, const T* b, int n_in, int n_out, const T* xl, const T* xh, T rel,
-                     T ab, bool sound, T* work, const int* iota, T* mag, T* zl, T* zh) {
+inline typename BitsOf<T>::V vup(typename BitsOf<T>::V x) {
+    typedef typename BitsOf<T>::V V;
+    typedef typename BitsOf<T>::IV IV;
+    const IV bits = (IV)x + ((x > 0) ? (IV{} + 1) : (IV{} - 1));
+    V y = (V)bits;
+    y = (x == 0) ? (V{} + std::numeric_limits<T>::denorm_min()) : y;
+    return ((x != x) | (x == std::numeric_limits<T>::infinity())) ? x : y;
+}
+
+template <typename T>
+inline typename BitsOf<T>::V vdown(typename BitsOf<T>::V x) {
+    return -vup<T>(-x);
+}
+
+template <typename T>
+inline typename BitsOf<T>::V vabs(typename BitsOf<T>::V x) {
+    typedef typename BitsOf<T>::IV IV;
+    const IV mask = (IV{} + 1) << (8 * sizeof(T) - 1);
+    return (typename BitsOf<T>::V)((IV)x & ~mask);
+}
+
+// Three products over the inputs in one pass (they share the loop and the loads of |W|):
+// zc = W c, zr = |W| r, mm = |W| mx for NC vectors of outputs.
+template <typename T, int NC>
+inline void affine_block(const T* c, const T* r, const T* mx, int n_in, const T* WT, const T* AWT, size_t po,
+                         T* zc, T* zr, T* mm) {
+    typedef typename BitsOf<T>::V V;
+    constexpr int VL = lanes<T>();
+    V ac[NC], ar[NC], am[NC];
+    for (int q = 0; q < NC; ++q) ac[q] = ar[q] = am[q] = V{};
+    for (int i = 0; i < n_in; ++i) {
+        const V cv = V{} + c[i], rv = V{} + r[i], mv = V{} + mx[i];
+        const T* w = WT + size_t(i) * po;
+        const T* aw = AWT + size_t(i) * po;
+        for (int q = 0; q < NC; ++q) {
+            const V a = vload<T>(aw + q * VL);
+            ac[q] += vload<T>(w + q * VL) * cv;
+            ar[q] += a * rv;
+            am[q] += a * mv;
+        }
+    }
+    for (int q = 0; q < NC; ++q) {
+        vstore<T>(zc + q * VL, ac[q]);
+        vstore<T>(zr + q * VL, ar[q]);
+        vstore<T>(mm + q * VL, am[q]);
+    }
+}
+
+template <typename T>
+void affine_interval(const T* WT, const T* AWT, const T* bp, const T* abp, int n_in, int n_out, const T* xl,
+                     const T* xh, T rel, T ab, bool sound, T* work, T* mag, T* zl, T* zh) {
     // mag = |W| max(|xl|, |xh|) + |b|; z = [W c + b -+ |W| r] -+ (rel mag + ab), outward. WT and
-    // AWT are W and |W| transposed, (n_in, padded(n_out)) with zero padding: each sum runs over
-    // the inputs in order, one lane per output neuron. `work`: 3 n_in + 3 padded(n_out) scratch.
-    const int po = padded<T>(n_out), chunks = po / lanes<T>();
+    // AWT are W and |W| transposed, (n_in, padded(n_out)) with zero padding, bp and abp the bias
+    // and its magnitude padded: each sum runs over the inputs in order, one lane per output
+    // neuron; the padding lanes compute on zeros and are never read as neurons. `work`: 3 n_in
+    // + 3 padded(n_out) scratch. zl, zh, mag: padded(n_out).
+    typedef typename BitsOf<T>::V V;
+    constexpr int VL = lanes<T>();
+    const int po = padded<T>(n_out), chunks = po / VL;
     T* c = work;
     T* r = c + n_in;
     T* mx = r + n_in;
@@ -252,21 +304,28 @@ void affine_interval(const T* WT, const T* AWT, const T* b, int n_in, int n_out,
         r[i] = (xh[i] - xl[i]) / 2;
         mx[i] = tmax(absval(xl[i]), absval(xh[i]));
     }
-    gemv<T>(c, iota, n_in, WT, po, chunks, zc);
-    gemv<T>(r, iota, n_in, AWT, po, chunks, zr);
-    gemv<T>(mx, iota, n_in, AWT, po, chunks, mm);
-    for (int j = 0; j < n_out; ++j) {
-        const T centre = zc[j] + b[j];
-        const T m = mm[j] + absval(b[j]);
-        mag[j] = sound ? m : T(0);
-        T l = centre - zr[j], h = centre + zr[j];
+    int q = 0;
+    for (; q + 4 <= chunks; q += 4) affine_block<T, 4>(c, r, mx, n_in, WT + q * VL, AWT + q * VL, po, zc + q * VL, zr + q * VL, mm + q * VL);
+    switch (chunks - q) {
+        case 3: affine_block<T, 3>(c, r, mx, n_in, WT + q * VL, AWT + q * VL, po, zc + q * VL, zr + q * VL, mm + q * VL); break;
+        case 2: affine_block<T, 2>(c, r, mx, n_in, WT + q * VL, AWT + q * VL, po, zc + q * VL, zr + q * VL, mm + q * VL); break;
+        case 1: affine_block<T, 1>(c, r, mx, n_in, WT + q * VL, AWT + q * VL, po, zc + q * VL, zr + q * VL, mm + q * VL); break;
+        default: break;
+    }
+    const V relv = V{} + rel, abv = V{} + ab;
+    for (int j = 0; j < po; j += VL) {
+        const V centre = vload<T>(zc + j) + vload<T>(bp + j);
+        const V m = vload<T>(mm + j) + vload<T>(abp + j);
+        const V rr = vload<T>(zr + j);
+        V l = centre - rr, h = centre + rr;
         if (sound) {
-            const T err = rel * m + ab;
-            l = down<T>(l - err);
-            h = up<T>(h + err);
+            const V err = relv * m + abv;
+            l = vdown<T>(l - err);
+            h = vup<T>(h + err);
         }
-        zl[j] = l;
-        zh[j] = h;
+        vstore<T>(mag + j, sound ? m : V{});
+        vstore<T>(zl + j, l);
+        vstore<T>(zh + j, h);
     }
 }
 
@@ -411,8 +470,6 @@ void run_boxes(const Net<T>& net, reach_native::Chunks& next) {
     s.best.assign(size_t(2) * width, T(0));
     s.work.assign(size_t(6) * pw, T(0));
     s.rows.assign(width, 0);
-    s.iota.resize(width);
-    for (int i = 0; i < width; ++i) s.iota[i] = i;
     s.live.resize(L);
     for (int k = 0; k < L; ++k) s.live[k].assign(net.dims[k + 1], 0);
     s.n_live.assign(L, 0);
@@ -434,14 +491,15 @@ void run_boxes(const Net<T>& net, reach_native::Chunks& next) {
             const bool relu = net.relu[k] != 0, last = k == L - 1;
             T* zl = s.zl[k].data();
             T* zh = s.zh[k].data();
-            affine_interval(net.WTp[k].data(), net.AWTp[k].data(), net.b[k], n_in, n_out, s.xl.data(), s.xh.data(),
-                            T(cf.layer_rel), T(cf.layer_abs), net.sound, s.work.data(), s.iota.data(), s.mag.data(), zl, zh);
+            affine_interval(net.WTp[k].data(), net.AWTp[k].data(), net.bp[k].data(), net.abp[k].data(), n_in, n_out,
+                            s.xl.data(), s.xh.data(), T(cf.layer_rel), T(cf.layer_abs), net.sound, s.work.data(),
+                            s.mag.data(), zl, zh);
             for (int j = 0; j < n_out; ++j)  // net_abs > 0 exactly when the layer is evaluated (and sound)
                 s.eps[j] = cf.net_abs > 0 ? T(cf.net_rel) * s.mag[j] + T(cf.net_abs) : T(0);
             if (tightened) {  // plain interval propagation alongside (the same box until a chain tightened one)
-                affine_interval(net.WTp[k].data(), net.AWTp[k].data(), net.b[k], n_in, n_out, s.il.data(),
-                                s.ih.data(), T(cf.layer_rel), T(cf.layer_abs), net.sound, s.work.data(),
-                                s.iota.data(), s.imag.data(), s.izl.data(), s.izh.data());
+                affine_interval(net.WTp[k].data(), net.AWTp[k].data(), net.bp[k].data(), net.abp[k].data(), n_in,
+                                n_out, s.il.data(), s.ih.data(), T(cf.layer_rel), T(cf.layer_abs), net.sound,
+                                s.work.data(), s.imag.data(), s.izl.data(), s.izh.data());
                 for (int j = 0; j < n_out; ++j) {
                     zl[j] = tmax(zl[j], s.izl[j]);
                     zh[j] = tmin(zh[j], s.izh[j]);
@@ -495,65 +553,76 @@ void run_boxes(const Net<T>& net, reach_native::Chunks& next) {
             if (last) break;
             // the ReLU's lines, x_{k+1}'s box, the substitution constants (deeppoly.py _relaxation,
             // _box_vectors, _subst_error, _substitution)
+            // one lane per neuron; lanes past n_out are set to 0 (the chains' vector loops read
+            // them as exact zeros)
+            typedef typename BitsOf<T>::V V;
+            typedef typename BitsOf<T>::IV IV;
+            constexpr int VL = lanes<T>();
+            const int po = padded<T>(n_out);
             T* su = s.su[k].data();
             T* tu = s.tu[k].data();
             T* sl = s.sl[k].data();
-            int n_live = 0;
-            for (int j = 0; j < n_out; ++j) {
-                const T l = zl[j], h = zh[j];
-                if (!relu) {
-                    su[j] = 1;
-                    tu[j] = 0;
-                    sl[j] = 1;
-                    s.live[k][n_live++] = j;
-                    continue;
-                }
-                const bool unstable = l < 0 && h > 0;
-                const T one = l >= 0 ? T(1) : T(0);
-                if (unstable) {
-                    T a = h / (h - l);
-                    T t;
-                    if (net.sound) {
-                        a = up<T>(a * T(1 + 2 * net.u));
-                        t = up<T>(-a * l * T(1 + net.u));
-                    } else {
-                        t = -a * l;
-                    }
-                    su[j] = a;
-                    tu[j] = t;
-                    sl[j] = h > -l ? T(1) : T(0);
-                } else {
-                    su[j] = one;
-                    tu[j] = 0;
-                    sl[j] = one;
-                }
-                if (su[j] != 0 || sl[j] != 0) s.live[k][n_live++] = j;
-            }
-            s.n_live_of(k) = n_live;
-            box_vectors(s.xl.data(), s.xh.data(), n_out, cf.box_rel, cf.box_abs, net.sound, s.lower[k].data(),
-                        s.upper[k].data());
+            T* lw = s.lower[k].data();
+            T* uw = s.upper[k].data();
             T* cn = s.cneg[k].data();
             T* cp = s.cpos[k].data();
-            const T* bk = net.b[k];
-            for (int j = 0; j < n_out; ++j) {
-                T v = 0;
-                if (net.sound) {
-                    if (relu) {
-                        const T zmax = tmax(absval(zl[j]), absval(zh[j]));
-                        v = (zmax * T(cf.v_zmax) + s.mag[j] * T(cf.v_mag) + s.eps[j] * T(cf.v_eps)) * T(cf.v_up);
+            const T* bk = net.bp[k].data();
+            const V zero = V{}, one_v = V{} + T(1);
+            IV lane;
+            for (int t = 0; t < VL; ++t) lane[t] = t;
+            for (int j = 0; j < po; j += VL) {
+                const IV valid = (lane + j) < n_out;
+                const V l = vload<T>(zl + j), h = vload<T>(zh + j);
+                V a = one_v, t = zero, b = one_v;  // upper slope, intercept, lower slope
+                if (relu) {
+                    const IV unstable = (l < 0) & (h > 0);
+                    const V one = (l >= 0) ? one_v : zero;
+                    V su_ = h / (unstable ? (h - l) : one_v);
+                    V tu_;
+                    if (net.sound) {
+                        su_ = vup<T>(su_ * T(1 + 2 * net.u));
+                        tu_ = vup<T>(-su_ * l * T(1 + net.u));
                     } else {
-                        v = (s.mag[j] * T(cf.v_mag) + s.eps[j]) * T(cf.v_up);
+                        tu_ = -su_ * l;
+                    }
+                    a = unstable ? su_ : one;
+                    t = unstable ? tu_ : zero;
+                    b = unstable ? ((h > -l) ? one_v : zero) : one;
+                }
+                vstore<T>(su + j, valid ? a : zero);
+                vstore<T>(tu + j, valid ? t : zero);
+                vstore<T>(sl + j, valid ? b : zero);
+                // x_{k+1}'s box vectors (deeppoly.py _box_vectors)
+                const V xl = vload<T>(s.xl.data() + j), xh = vload<T>(s.xh.data() + j);
+                const V c = (xl + xh) / 2;
+                V w = (xh - xl) / 2;
+                if (net.sound) {
+                    const V axl = vabs<T>(xl), axh = vabs<T>(xh);
+                    w = w + T(cf.box_rel) * (((axl != axl) | (axl > axh)) ? axl : axh) + T(cf.box_abs);
+                }
+                vstore<T>(lw + j, valid ? c - w : zero);
+                vstore<T>(uw + j, valid ? c + w : zero);
+                // v and the substitution constants (deeppoly.py _subst_error, _substitution)
+                V v = zero;
+                if (net.sound) {
+                    const V mg = vload<T>(s.mag.data() + j), ep = vload<T>(s.eps.data() + j);
+                    if (relu) {
+                        const V al = vabs<T>(l), ah = vabs<T>(h);
+                        const V zmax = ((al != al) | (al > ah)) ? al : ah;
+                        v = (zmax * T(cf.v_zmax) + mg * T(cf.v_mag) + ep * T(cf.v_eps)) * T(cf.v_up);
+                    } else {
+                        v = (mg * T(cf.v_mag) + ep) * T(cf.v_up);
                     }
                     v = v + T(cf.v_tiny2);
                 }
-                if (relu) {
-                    cn[j] = sl[j] * (bk[j] - v);
-                    cp[j] = su[j] * (bk[j] + v) + tu[j];
-                } else {
-                    cn[j] = bk[j] - v;
-                    cp[j] = bk[j] + v;
-                }
+                const V bj = vload<T>(bk + j);
+                vstore<T>(cn + j, valid ? (relu ? b * (bj - v) : bj - v) : zero);
+                vstore<T>(cp + j, valid ? (relu ? a * (bj + v) + t : bj + v) : zero);
             }
+            int n_live = 0;
+            for (int j = 0; j < n_out; ++j)
+                if (su[j] != 0 || sl[j] != 0) s.live[k][n_live++] = j;
+            s.n_live_of(k) = n_live;
             (void)u;
         }
     }
@@ -565,6 +634,8 @@ int run(Net<T>& net, int threads) {
     net.Wp.resize(net.L);
     net.WTp.resize(net.L);
     net.AWTp.resize(net.L);
+    net.bp.resize(net.L);
+    net.abp.resize(net.L);
     for (int k = 0; k < net.L; ++k) {
         const int n_in = net.dims[k], n_out = net.dims[k + 1], p = padded<T>(n_in);
         net.Wp[k].assign(size_t(n_out) * p, T(0));
@@ -573,6 +644,12 @@ int run(Net<T>& net, int threads) {
         const int po = padded<T>(n_out);
         net.WTp[k].assign(size_t(n_in) * po, T(0));
         net.AWTp[k].assign(size_t(n_in) * po, T(0));
+        net.bp[k].assign(po, T(0));
+        net.abp[k].assign(po, T(0));
+        for (int j = 0; j < n_out; ++j) {
+            net.bp[k][j] = net.b[k][j];
+            net.abp[k][j] = absval(net.b[k][j]);
+        }
         for (int j = 0; j < n_out; ++j)
             for (int i = 0; i < n_in; ++i) {
                 const T w = net.W[k][size_t(j) * n_in + i];
@@ -591,7 +668,7 @@ int entry(int64_t B, int32_t L, const int32_t* dims, const int32_t* relu, const 
           T* lin_A, T* lin_a, const T* const* known_lo, const T* const* known_hi, int32_t flags, int32_t threads) {
     // coef: 11 doubles per layer (Coef's fields in order); scalars: in_box_rel, in_box_abs, u
     Net<T> net{B, L, dims, relu, W, b, reinterpret_cast<const Coef*>(coef), scalars[0], scalars[1], scalars[2],
-               (flags & 1) != 0, (flags & 2) != 0, lo, hi, z_lo, z_hi, lin_A, lin_a, known_lo, known_hi, {}, {}, {}};
+               (flags & 1) != 0, (flags & 2) != 0, lo, hi, z_lo, z_hi, lin_A, lin_a, known_lo, known_hi, {}, {}, {}, {}, {}};
     return run(net, threads);
 }
 
