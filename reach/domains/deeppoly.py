@@ -34,7 +34,6 @@ from __future__ import annotations
 import ctypes
 import math
 import threading
-import warnings
 from collections import OrderedDict
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -221,7 +220,6 @@ def _matmul(M: torch.Tensor, W: torch.Tensor, out: torch.Tensor | None) -> torch
     return out
 
 
-_native_warned = False
 _native_static: OrderedDict = OrderedDict()  # per (params list, sound): the kernel's per-network arguments
 _NATIVE_STATIC_MAX = 32
 
@@ -549,15 +547,10 @@ class DeepPoly(Domain):
 
     def _run_native(self, network: Network, box: Box, known=None) -> Result | None:
         """`run` in the native kernel, or None where it cannot run (then the torch code does)."""
-        global _native_warned
         from .. import native
 
-        lib = native.library()
+        lib = native.library_for("DeepPoly(native=True)")
         if lib is None:
-            if not _native_warned:
-                _native_warned = True
-                warnings.warn(f"reach: DeepPoly(native=True): {native.unavailable()}; running the torch code",
-                              RuntimeWarning, stacklevel=3)
             return None
         lo, hi, batch_shape, empty = self.prepare(network, box)
         if lo.device.type != "cpu":

@@ -115,7 +115,6 @@ def _run_compiled(dom: Domain, layers, lo, hi):
         return None
 
 
-_native_warned = False
 _native_static: OrderedDict = OrderedDict()  # per (params list, sound): its ctypes arrays (_native_arrays)
 _NATIVE_STATIC_MAX = 32
 
@@ -152,13 +151,8 @@ def _run_native(dom: Domain, layers: list[LayerParams], lo: torch.Tensor, hi: to
         return None
     from .. import native
 
-    global _native_warned
-    lib = native.library()
+    lib = native.library_for("Interval(native=True)")
     if lib is None:
-        if not _native_warned:
-            _native_warned = True
-            warnings.warn(f"reach: Interval(native=True): {native.unavailable()}; running the torch code",
-                          RuntimeWarning, stacklevel=3)
         return None
     fn = lib.reach_interval_f32 if lo.dtype == torch.float32 else lib.reach_interval_f64
     dims, relu, W, b, rel, abs_, _, _ = _native_arrays(dom, layers)

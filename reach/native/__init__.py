@@ -31,9 +31,10 @@ import stat
 import subprocess
 import tempfile
 import threading
+import warnings
 from pathlib import Path
 
-__all__ = ["library", "unavailable", "FLAGS", "SOURCES", "cache_dir"]
+__all__ = ["library", "library_for", "unavailable", "FLAGS", "SOURCES", "cache_dir"]
 
 SOURCES = (Path(__file__).with_name("interval.cpp"), Path(__file__).with_name("deeppoly.cpp"))
 HEADERS = (Path(__file__).with_name("parallel.h"),)  # included by the sources: part of the cache key
@@ -45,6 +46,7 @@ _lock = threading.Lock()
 _lib: ctypes.CDLL | None = None
 _why: str | None = None
 _tried = False
+_warned: set[str] = set()  # the callers library_for has warned for
 
 
 def cache_dir() -> Path:
@@ -169,3 +171,13 @@ def unavailable() -> str | None:
     """None if `library()` gives the library, else why it cannot (this builds it if not tried)."""
     library()
     return _why
+
+
+def library_for(what: str, stacklevel: int = 3) -> ctypes.CDLL | None:
+    """`library()` for a caller that falls back to its torch code without it: the first time it
+    is missing for `what` (e.g. "Interval(native=True)"), one RuntimeWarning says why."""
+    lib = library()
+    if lib is None and what not in _warned:
+        _warned.add(what)
+        warnings.warn(f"reach: {what}: {_why}; running the torch code", RuntimeWarning, stacklevel=stacklevel + 1)
+    return lib

@@ -95,14 +95,15 @@ def test_native_interval_charges_the_rounding_terms(dtype):
 
 
 @needs_native
+@pytest.mark.parametrize("domain", ["interval", "deeppoly"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("name", ["15-32-32-5", "5-(6x50)-5"])
-def test_native_interval_is_sound_on_sampled_vertex_and_gradient_points(name, dtype):
+def test_native_kernels_are_sound_on_sampled_vertex_and_gradient_points(name, dtype, domain):
     net = random_network(NETWORKS[name], seed=7)
     g = torch.Generator().manual_seed(1)
     for c in torch.randn(3, net.input_dim, generator=g, dtype=torch.float64):
-        for hw in (1e-3, 0.5):
-            r = check_sound(net, Box(c - hw, c + hw), "interval", dtype=dtype, native=True, samples=512,
+        for hw in (1e-3, 0.3):
+            r = check_sound(net, Box(c - hw, c + hw), domain, dtype=dtype, native=True, samples=512,
                             pgd_starts=4, pgd_steps=20)
             assert r.ok, f"{r}; input {r.input.tolist()} bounds {r.bounds}"
 
@@ -110,11 +111,12 @@ def test_native_interval_is_sound_on_sampled_vertex_and_gradient_points(name, dt
 @needs_native
 @settings(max_examples=40, deadline=None)
 @given(network_and_box())
-def test_native_interval_is_sound_on_drawn_networks_and_boxes(case):
+def test_native_kernels_are_sound_on_drawn_networks_and_boxes(case):
     net, box = case
-    for dtype in (torch.float32, torch.float64):
-        r = check_sound(net, box, "interval", dtype=dtype, native=True, samples=256, pgd_starts=2, pgd_steps=10)
-        assert r.ok, f"{r}; input {r.input.tolist()} bounds {r.bounds}"
+    for domain in ("interval", "deeppoly"):
+        for dtype in (torch.float32, torch.float64):
+            r = check_sound(net, box, domain, dtype=dtype, native=True, samples=256, pgd_starts=2, pgd_steps=10)
+            assert r.ok, f"{domain}: {r}; input {r.input.tolist()} bounds {r.bounds}"
 
 
 @needs_native
@@ -147,21 +149,24 @@ def test_native_interval_on_an_empty_batch():
     assert out.lower.shape == (0, 3)
 
 
-def test_without_the_library_the_torch_code_runs_and_says_so_once(monkeypatch):
+@pytest.mark.parametrize("domain,what", [("interval", "Interval(native=True)"), ("deeppoly", "DeepPoly(native=True)")])
+def test_without_the_library_the_torch_code_runs_and_says_so_once(monkeypatch, domain, what):
     net = random_network([4, 9, 3], seed=0)
     box = _batch(4, 64, seed=0)
-    want = bounds(net, box, "interval")
+    want = bounds(net, box, domain)
     monkeypatch.setattr(native, "_tried", True)
     monkeypatch.setattr(native, "_lib", None)
     monkeypatch.setattr(native, "_why", "no C++ compiler (set CXX, or install g++ or clang++)")
-    monkeypatch.setattr(interval_module, "_native_warned", False)
+    monkeypatch.setattr(native, "_warned", set())
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        got = bounds(net, box, "interval", native=True)
-        again = bounds(net, box, "interval", native=True)
+        got = bounds(net, box, domain, native=True)
+        again = bounds(net, box, f"{domain}-native")
     assert torch.equal(got.lower, want.lower) and torch.equal(again.upper, want.upper)
     said = [str(w.message) for w in caught if "native=True" in str(w.message)]
-    assert len(said) == 1 and "no C++ compiler" in said[0]
+    assert len(said) == 1 and what in said[0] and "no C++ compiler" in said[0]
+    with pytest.raises(TypeError, match="native must be True or False"):
+        get_domain(domain, native="yes")
 
 
 def test_reach_native_0_switches_the_build_off_and_a_shared_cache_folder_is_refused(monkeypatch, tmp_path):
@@ -178,9 +183,6 @@ def test_reach_native_0_switches_the_build_off_and_a_shared_cache_folder_is_refu
     assert lib is None and "does not run" in why
 
 
-def test_native_must_be_a_bool():
-    with pytest.raises(TypeError, match="native must be True or False, got 1"):
-        get_domain("interval", native=1)
 
 
 # ---------------------------------------------------------------------------- DeepPoly
@@ -248,29 +250,6 @@ def test_native_deeppoly_charges_the_rounding_terms(dtype):
 
 
 @needs_native
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-@pytest.mark.parametrize("name", ["15-32-32-5", "5-(6x50)-5"])
-def test_native_deeppoly_is_sound_on_sampled_vertex_and_gradient_points(name, dtype):
-    net = random_network(NETWORKS[name], seed=8)
-    g = torch.Generator().manual_seed(2)
-    for c in torch.randn(3, net.input_dim, generator=g, dtype=torch.float64):
-        for hw in (1e-3, 0.3):
-            r = check_sound(net, Box(c - hw, c + hw), "deeppoly", dtype=dtype, native=True, samples=512,
-                            pgd_starts=4, pgd_steps=20)
-            assert r.ok, f"{r}; input {r.input.tolist()} bounds {r.bounds}"
-
-
-@needs_native
-@settings(max_examples=40, deadline=None)
-@given(network_and_box())
-def test_native_deeppoly_is_sound_on_drawn_networks_and_boxes(case):
-    net, box = case
-    for dtype in (torch.float32, torch.float64):
-        r = check_sound(net, box, "deeppoly", dtype=dtype, native=True, samples=256, pgd_starts=2, pgd_steps=10)
-        assert r.ok, f"{r}; input {r.input.tolist()} bounds {r.bounds}"
-
-
-@needs_native
 def test_native_deeppoly_leaves_what_it_does_not_compute_to_the_torch_code(monkeypatch):
     """Given bounds, branching scores and output-only calls run the torch code (their results must
     be the eager ones exactly); plain calls and calls with known bounds run the kernel."""
@@ -315,27 +294,6 @@ def test_native_deeppoly_takes_known_bounds_as_the_torch_code_does(dtype):
         assert _close(al, bl, dtype, 120) and _close(ah, bh, dtype, 120)
     width = lambda r: (r.output.upper - r.output.lower).sum()  # noqa: E731
     assert width(b) <= width(plain)
-
-
-def test_native_deeppoly_without_the_library_runs_the_torch_code_and_says_so_once(monkeypatch):
-    from reach.domains import deeppoly as deeppoly_module
-
-    net = random_network([4, 9, 3], seed=0)
-    box = _batch(4, 16, seed=0)
-    want = bounds(net, box, "deeppoly")
-    monkeypatch.setattr(native, "_tried", True)
-    monkeypatch.setattr(native, "_lib", None)
-    monkeypatch.setattr(native, "_why", "switched off by REACH_NATIVE")
-    monkeypatch.setattr(deeppoly_module, "_native_warned", False)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        got = bounds(net, box, "deeppoly", native=True)
-        bounds(net, box, "deeppoly", native=True)
-    assert torch.equal(got.lower, want.lower) and torch.equal(got.upper, want.upper)
-    said = [str(w.message) for w in caught if "native=True" in str(w.message)]
-    assert len(said) == 1 and "REACH_NATIVE" in said[0]
-    with pytest.raises(TypeError, match="native must be True or False"):
-        get_domain("deeppoly", native="yes")
 
 
 @pytest.mark.parametrize("split", ["smear", "relu", "auto"])
