@@ -23,4 +23,8 @@ try:
 except BAD_INPUT as e:
     print(f"prepare_instance: {e}", file=sys.stderr)
     sys.exit(1)
+
+from reach import native
+
+native.library()  # reach's C++ kernels built (or found in their cache) outside the instance's time
 PY
