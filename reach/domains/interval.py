@@ -8,8 +8,8 @@ eager speed on this project's benchmark networks (docs/reach.md, "Compiled inter
 floating-point argument is the eager one: see `compile_ok`.
 
 `Interval(native=True)` runs them in reach's C++ kernel (reach/native/interval.cpp, compiled
-for this CPU at first use): the whole network per tile of 16 boxes, every layer's quantities
-kept in cache, one vector lane per box. Same formulas and outward roundings; only the order of
+for this CPU at first use): the whole network per tile of one vector of boxes (8 float32 or 4
+float64), every layer's quantities kept in cache, one lane per box, 4 outputs per pass. Same formulas and outward roundings; only the order of
 the additions inside each product differs, which the error model covers (docs/reach.md,
 "Native code"). CPU tensors only; elsewhere, or where it cannot be built, the torch code runs."""
 
