@@ -34,7 +34,6 @@ from __future__ import annotations
 import ctypes
 import math
 import threading
-from collections import OrderedDict
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -42,6 +41,7 @@ import torch
 
 from ..box import Box
 from ..crown import clamp_slopes
+from ..native import PerNetwork
 from ..network import LayerParams, Network
 from ..rounding import gamma
 from .base import Domain, LayerBounds, Result, interval_relu
@@ -220,8 +220,7 @@ def _matmul(M: torch.Tensor, W: torch.Tensor, out: torch.Tensor | None) -> torch
     return out
 
 
-_native_static: OrderedDict = OrderedDict()  # per (params list, sound): the kernel's per-network arguments
-_NATIVE_STATIC_MAX = 32
+_native_cache = PerNetwork()  # DeepPoly._native_arrays per parameter list
 
 
 class DeepPoly(Domain):
@@ -511,13 +510,7 @@ class DeepPoly(Domain):
     def _native_arrays(self, params: list[LayerParams]):
         """The per-network arguments of reach_deeppoly_*: widths, ReLU flags, weight and bias
         pointers, and per layer the coefficients this class computes in Python (Coef in
-        deeppoly.cpp, 11 doubles), built once per parameter list (the entry keeps the list alive,
-        so the pointers stay valid while it is cached)."""
-        key = (id(params), self.sound)
-        hit = _native_static.get(key)
-        if hit is not None and hit[0] is params:
-            _native_static.move_to_end(key)
-            return hit[1]
+        deeppoly.cpp, 11 doubles)."""
         L, e, dt = len(params), self.err, self.dtype
         u = e.u
         coef = []
@@ -535,15 +528,11 @@ class DeepPoly(Domain):
         scalars = [5 * gamma(n0 + 2, dt) if self.sound else 0.0, e.compute_abs(n0), u]
         Ws = [p.W.contiguous() for p in params]
         bs = [p.b.contiguous() for p in params]
-        arrays = ((ctypes.c_int32 * (L + 1))(n0, *(p.n_out for p in params)),
+        return ((ctypes.c_int32 * (L + 1))(n0, *(p.n_out for p in params)),
                   (ctypes.c_int32 * L)(*(int(p.relu) for p in params)),
                   (ctypes.c_void_p * L)(*(w.data_ptr() for w in Ws)),
                   (ctypes.c_void_p * L)(*(b.data_ptr() for b in bs)),
                   (ctypes.c_double * len(coef))(*coef), (ctypes.c_double * 3)(*scalars), Ws, bs)
-        _native_static[key] = (params, arrays)
-        while len(_native_static) > _NATIVE_STATIC_MAX:
-            _native_static.popitem(last=False)
-        return arrays
 
     def _run_native(self, network: Network, box: Box, known=None) -> Result | None:
         """`run` in the native kernel, or None where it cannot run (then the torch code does)."""
@@ -556,7 +545,8 @@ class DeepPoly(Domain):
         if lo.device.type != "cpu":
             return None
         params = network.params(self.dtype, lo.device)
-        dims, relu, W, b, coef, scalars, _, _ = self._native_arrays(params)
+        dims, relu, W, b, coef, scalars, _, _ = _native_cache.get(params, self.sound,
+                                                                  lambda: self._native_arrays(params))
         lo, hi = lo.contiguous(), hi.contiguous()
         B, L, n_out = lo.shape[0], len(params), params[-1].n_out
         zs = [(torch.empty(B, p.n_out, dtype=self.dtype), torch.empty(B, p.n_out, dtype=self.dtype)) for p in params]

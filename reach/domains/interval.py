@@ -17,11 +17,11 @@ from __future__ import annotations
 
 import ctypes
 import warnings
-from collections import OrderedDict
 
 import torch
 
 from ..box import Box
+from ..native import PerNetwork
 from ..network import LayerParams, Network
 from .base import Domain, LayerBounds, Result, interval_relu
 
@@ -115,33 +115,22 @@ def _run_compiled(dom: Domain, layers, lo, hi):
         return None
 
 
-_native_static: OrderedDict = OrderedDict()  # per (params list, sound): its ctypes arrays (_native_arrays)
-_NATIVE_STATIC_MAX = 32
+_native_cache = PerNetwork()  # _native_arrays per parameter list
 
 
 def _native_arrays(dom: Domain, layers: list[LayerParams]):
     """The per-network arguments of the native kernel (widths, ReLU flags, weight and bias
-    pointers, error coefficients), built once per parameter list: the entry keeps the list, so
-    the tensors the pointers name stay alive while it is cached."""
-    key = (id(layers), dom.sound)
-    hit = _native_static.get(key)
-    if hit is not None and hit[0] is layers:
-        _native_static.move_to_end(key)
-        return hit[1]
+    pointers, error coefficients)."""
     L = len(layers)
     Ws = [p.W.contiguous() for p in layers]
     bs = [p.b.contiguous() for p in layers]
-    arrays = ((ctypes.c_int32 * (L + 1))(layers[0].n_in, *(p.n_out for p in layers)),
+    return ((ctypes.c_int32 * (L + 1))(layers[0].n_in, *(p.n_out for p in layers)),
               (ctypes.c_int32 * L)(*(int(p.relu) for p in layers)),
               (ctypes.c_void_p * L)(*(w.data_ptr() for w in Ws)),
               (ctypes.c_void_p * L)(*(b.data_ptr() for b in bs)),
               (ctypes.c_double * L)(*(dom.layer_rel(p) if dom.sound else 0.0 for p in layers)),
               (ctypes.c_double * L)(*(dom.layer_abs(p) if dom.sound else 0.0 for p in layers)),
               Ws, bs)
-    _native_static[key] = (layers, arrays)
-    while len(_native_static) > _NATIVE_STATIC_MAX:
-        _native_static.popitem(last=False)
-    return arrays
 
 
 def _run_native(dom: Domain, layers: list[LayerParams], lo: torch.Tensor, hi: torch.Tensor):
@@ -155,7 +144,7 @@ def _run_native(dom: Domain, layers: list[LayerParams], lo: torch.Tensor, hi: to
     if lib is None:
         return None
     fn = lib.reach_interval_f32 if lo.dtype == torch.float32 else lib.reach_interval_f64
-    dims, relu, W, b, rel, abs_, _, _ = _native_arrays(dom, layers)
+    dims, relu, W, b, rel, abs_, _, _ = _native_cache.get(layers, dom.sound, lambda: _native_arrays(dom, layers))
     lo, hi = lo.contiguous(), hi.contiguous()
     B, L = lo.shape[0], len(layers)
     in_lo, in_hi = torch.empty_like(lo), torch.empty_like(hi)

@@ -32,12 +32,13 @@ import subprocess
 import tempfile
 import threading
 import warnings
+from collections import OrderedDict
 from pathlib import Path
 
-__all__ = ["library", "library_for", "unavailable", "FLAGS", "SOURCES", "cache_dir"]
+__all__ = ["library", "library_for", "unavailable", "PerNetwork", "FLAGS", "SOURCES", "cache_dir"]
 
 SOURCES = (Path(__file__).with_name("interval.cpp"), Path(__file__).with_name("deeppoly.cpp"))
-HEADERS = (Path(__file__).with_name("parallel.h"),)  # included by the sources: part of the cache key
+HEADERS = (Path(__file__).with_name("parallel.h"), Path(__file__).with_name("vec.h"))  # included by the sources: part of the cache key
 FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-pthread", "-ffp-contract=fast", "-fno-fast-math")
 _ARCH_FLAGS = ("-march=native",)  # dropped, with a second try, where the compiler rejects it
 _VERSION = 1  # reach_native_version() of the library this code expects
@@ -181,3 +182,26 @@ def library_for(what: str, stacklevel: int = 3) -> ctypes.CDLL | None:
         _warned.add(what)
         warnings.warn(f"reach: {what}: {_why}; running the torch code", RuntimeWarning, stacklevel=stacklevel + 1)
     return lib
+
+
+class PerNetwork:
+    """The kernels' per-network arguments (ctypes arrays of widths, flags, weight pointers,
+    coefficients), built once per parameter list (`Network.params`, cached per dtype and device)
+    and kept for the `size` lists used last. An entry holds its list, so the tensors its pointers
+    name stay alive while it is cached, and an id is never reused for another list meanwhile."""
+
+    def __init__(self, size: int = 32):
+        self._entries: OrderedDict = OrderedDict()
+        self.size = size
+
+    def get(self, params: list, sound: bool, build):
+        key = (id(params), sound)
+        hit = self._entries.get(key)
+        if hit is not None and hit[0] is params:
+            self._entries.move_to_end(key)
+            return hit[1]
+        arrays = build()
+        self._entries[key] = (params, arrays)
+        while len(self._entries) > self.size:
+            self._entries.popitem(last=False)
+        return arrays

@@ -28,6 +28,7 @@
 #include <vector>
 
 #include "parallel.h"
+#include "vec.h"
 
 namespace {
 
@@ -36,22 +37,22 @@ struct BitsOf;
 template <>
 struct BitsOf<float> {
     typedef int32_t I;
-    typedef float V __attribute__((vector_size(32)));
-    typedef int32_t IV __attribute__((vector_size(32)));
+    typedef reach_native::Vec<float>::V V;
+    typedef reach_native::Vec<float>::I IV;
 };
 template <>
 struct BitsOf<double> {
     typedef int64_t I;
-    typedef double V __attribute__((vector_size(32)));
-    typedef int64_t IV __attribute__((vector_size(32)));
+    typedef reach_native::Vec<double>::V V;
+    typedef reach_native::Vec<double>::I IV;
 };
 
 // Rows and per-neuron vectors are stored padded with zeros to a whole number of vectors, so the
 // inner loops are vector loops without tails (an exact zero changes no sum).
-template <typename T>
-constexpr int lanes() {
-    return int(sizeof(typename BitsOf<T>::V) / sizeof(T));
-}
+using reach_native::lanes;
+using reach_native::vabs;
+using reach_native::vdown;
+using reach_native::vup;
 
 template <typename T>
 inline int padded(int n) {
@@ -229,31 +230,7 @@ struct Scratch {
     std::vector<int> rows;
     std::vector<std::vector<int>> live;  // per layer: the neurons not dead in this box (M's nonzero columns)
     std::vector<int> n_live;
-    int& n_live_of(int k) { return n_live[k]; }
 };
-
-// Vector forms of up, down and |x| (one lane per neuron), exactly the scalar ones.
-template <typename T>
-inline typename BitsOf<T>::V vup(typename BitsOf<T>::V x) {
-    typedef typename BitsOf<T>::V V;
-    typedef typename BitsOf<T>::IV IV;
-    const IV bits = (IV)x + ((x > 0) ? (IV{} + 1) : (IV{} - 1));
-    V y = (V)bits;
-    y = (x == 0) ? (V{} + std::numeric_limits<T>::denorm_min()) : y;
-    return ((x != x) | (x == std::numeric_limits<T>::infinity())) ? x : y;
-}
-
-template <typename T>
-inline typename BitsOf<T>::V vdown(typename BitsOf<T>::V x) {
-    return -vup<T>(-x);
-}
-
-template <typename T>
-inline typename BitsOf<T>::V vabs(typename BitsOf<T>::V x) {
-    typedef typename BitsOf<T>::IV IV;
-    const IV mask = (IV{} + 1) << (8 * sizeof(T) - 1);
-    return (typename BitsOf<T>::V)((IV)x & ~mask);
-}
 
 // Three products over the inputs in one pass (they share the loop and the loads of |W|):
 // zc = W c, zr = |W| r, mm = |W| mx for NC vectors of outputs.
@@ -474,7 +451,6 @@ void run_boxes(const Net<T>& net, reach_native::Chunks& next) {
     for (int k = 0; k < L; ++k) s.live[k].assign(net.dims[k + 1], 0);
     s.n_live.assign(L, 0);
     const int n0 = net.dims[0];
-    const T u = T(net.u);
     int64_t begin, end;
     while (next(begin, end))
     for (int64_t bx = begin; bx < end; ++bx) {
@@ -622,8 +598,7 @@ void run_boxes(const Net<T>& net, reach_native::Chunks& next) {
             int n_live = 0;
             for (int j = 0; j < n_out; ++j)
                 if (su[j] != 0 || sl[j] != 0) s.live[k][n_live++] = j;
-            s.n_live_of(k) = n_live;
-            (void)u;
+            s.n_live[k] = n_live;
         }
     }
 }

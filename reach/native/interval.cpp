@@ -27,50 +27,21 @@
 #include <vector>
 
 #include "parallel.h"
+#include "vec.h"
 
 namespace {
-
-// One vector of boxes: 8 float32 or 4 float64 lanes (GCC / clang vector extensions; lowered to
-// whatever SIMD the target has). VecOf<T>::I is the integer vector of the same lanes.
-template <typename T>
-struct VecOf;
-template <>
-struct VecOf<float> {
-    typedef float V __attribute__((vector_size(32)));
-    typedef int32_t I __attribute__((vector_size(32)));
-};
-template <>
-struct VecOf<double> {
-    typedef double V __attribute__((vector_size(32)));
-    typedef int64_t I __attribute__((vector_size(32)));
-};
 
 constexpr int JB = 4;  // output neurons computed together (they share the loads of c, r, m)
 
 template <typename T>
 struct Kernel {
-    typedef typename VecOf<T>::V V;
-    typedef typename VecOf<T>::I I;
-    static constexpr int TILE = int(sizeof(V) / sizeof(T));  // boxes per tile: one lane each
+    typedef typename reach_native::Vec<T>::V V;
+    static constexpr int TILE = reach_native::lanes<T>();  // boxes per tile: one lane each
 
     static V splat(T x) { return V{} + x; }
-
-    // |x| with the sign bit cleared, as torch.abs (|-0| = +0, NaN stays NaN)
-    static V vabs(V x) {
-        const I mask = (I{} + 1) << (8 * sizeof(T) - 1);
-        return (V)((I)x & ~mask);
-    }
-
-    // nextafter(x, +inf), exactly as torch.nextafter: NaN and +inf unchanged, +-0 -> the
-    // smallest subnormal, otherwise one step of the bit pattern away from or toward zero
-    static V up(V x) {
-        const I bits = (I)x + ((x > 0) ? (I{} + 1) : (I{} - 1));
-        V y = (V)bits;
-        y = (x == 0) ? splat(std::numeric_limits<T>::denorm_min()) : y;
-        return ((x != x) | (x == std::numeric_limits<T>::infinity())) ? x : y;
-    }
-
-    static V down(V x) { return -up(-x); }
+    static V vabs(V x) { return reach_native::vabs<T>(x); }
+    static V up(V x) { return reach_native::vup<T>(x); }
+    static V down(V x) { return reach_native::vdown<T>(x); }
 };
 
 template <typename T>
