@@ -34,7 +34,7 @@ import torch
 
 import reach
 from reach import Box, Network, NetworkFormatError
-from reach.bab import CHECK_SPLITS
+from reach.bab import CHECK_SPLITS, RELU_DOMAINS
 from reach.files import read_maybe_gzipped
 from reach.onnx import load_onnx
 from reach.vnnlib import VnnlibError, VnnlibSpec, read_vnnlib
@@ -67,7 +67,7 @@ class Options:
             raise ValueError(reach.DOMAINS.unknown(self.domain))
         if self.split not in CHECK_SPLITS:
             raise ValueError(f"unknown split {self.split!r}; choose one of {', '.join(CHECK_SPLITS)}")
-        if self.split == "relu" and self.domain not in ("deeppoly", "deeppoly-native"):
+        if self.split == "relu" and self.domain not in RELU_DOMAINS:
             raise ValueError(f"--split relu needs --domain deeppoly or deeppoly-native (their bounds carry the split "
                              f"constraints), got {self.domain}")
         if not 0.0 <= self.attack_share <= 1.0 or self.max_leaves < 1:
