@@ -41,7 +41,7 @@ import torch
 
 from ..box import Box
 from ..crown import clamp_slopes
-from ..native import PerNetwork
+from .. import native
 from ..network import LayerParams, Network
 from ..rounding import gamma
 from .base import Domain, LayerBounds, Result, interval_relu
@@ -175,6 +175,18 @@ class _Workspace:
 
 
 _SHARED_STEP_MIN = 16  # boxes from which a chain's shared first step is one product (_shared_relu_step)
+_SHARED_STEP_MAX_IN = 64  # ... for layers of at most this many inputs: it does 2x the multiply-adds
+_SHARED_STEP_MAX_Q = 1 << 22  # ... and a Q of at most this many elements (its own memory pass)
+
+
+def _shared_step_pays(B: int, R2: int, W: torch.Tensor) -> bool:
+    """Whether `_shared_relu_step` is faster than forming M: it saves M's three passes over the
+    batch's largest tensor (B, 2R, n) but does twice the multiply-adds of M W and forms
+    Q (2n, 2R, n_in) first, so it pays for many boxes over narrow layers only. Measured, one
+    thread: 15-32-32-5 and 5-(6x50)-5 at 1,024-4,096 boxes 1.3-2x faster with it; mnist_fc
+    256x4 (layers of 784 and 256 inputs) 15x slower at 16 boxes (Q 67 M elements), 2.5x at 64."""
+    n, n_in = W.shape
+    return B >= _SHARED_STEP_MIN and n_in <= _SHARED_STEP_MAX_IN and 2 * n * R2 * n_in <= _SHARED_STEP_MAX_Q
 
 
 def _shared_relu_step(P: torch.Tensor, N: torch.Tensor, relax: ReluRelaxation, W: torch.Tensor,
@@ -220,14 +232,23 @@ def _matmul(M: torch.Tensor, W: torch.Tensor, out: torch.Tensor | None) -> torch
     return out
 
 
-_native_cache = PerNetwork()  # DeepPoly._native_arrays per parameter list
+_native_cache = native.PerNetwork()  # DeepPoly._native_arrays per parameter list
+
+
+class _NativeExtras(ctypes.Structure):
+    """Extras<T> in deeppoly.cpp: what a call adds to the boxes (null pointers where absent)."""
+
+    _fields_ = [("known_lo", ctypes.c_void_p), ("known_hi", ctypes.c_void_p), ("given_lo", ctypes.c_void_p),
+                ("given_hi", ctypes.c_void_p), ("infeasible", ctypes.c_void_p), ("scores", ctypes.c_void_p),
+                ("alpha", ctypes.c_void_p), ("layout", ctypes.c_void_p)]
 
 
 class DeepPoly(Domain):
     """`native=True`: the same computation in reach's C++ kernel (reach/native/deeppoly.cpp, built
     for this CPU at first use), one box at a time with its own unstable neurons, for boxes on the
-    CPU and calls without given bounds, slopes, multipliers or branching scores (and with
-    `concretize_every_layer`; `known` bounds are taken); anything else runs the torch code."""
+    CPU and calls without multipliers (`lagrange`) and with `concretize_every_layer` (known and
+    given bounds, split constraints, slopes, branching scores and output-only calls are taken);
+    anything else runs the torch code."""
 
     name = "deeppoly"
 
@@ -403,7 +424,7 @@ class DeepPoly(Domain):
                 if scores is not None:  # P's rows R.. are the negated rows: their upper = -lower bound
                     scores.append((P.narrow(-2, R2 // 2, R2 // 2) * relax.upper_intercept.unsqueeze(1)).sum(dim=-2))
                 split_terms = lagrange is not None and lagrange[i] is not None
-                if lam.dim() == 2 and B >= _SHARED_STEP_MIN and not split_terms:
+                if lam.dim() == 2 and not split_terms and _shared_step_pays(B, R2, q.W):
                     # rows shared by the batch: M W in one product, M never formed (_shared_relu_step)
                     lam = _shared_relu_step(P, N, relax, q.W, ws.take((B, R2, q.n_in), P, N))
                     continue
@@ -507,10 +528,11 @@ class DeepPoly(Domain):
         return z_lo.scatter(1, rows, new_lo), z_hi.scatter(1, rows, new_hi)
 
     # ------------------------------------------------------------------ native kernel
-    def _native_arrays(self, params: list[LayerParams]):
+    def _native_arrays(self, lib, params: list[LayerParams]):
         """The per-network arguments of reach_deeppoly_*: widths, ReLU flags, weight and bias
-        pointers, and per layer the coefficients this class computes in Python (Coef in
-        deeppoly.cpp, 11 doubles)."""
+        pointers, per layer the coefficients this class computes in Python (Coef in
+        deeppoly.cpp, 11 doubles), and the weights laid out for the kernel's loops (made once
+        here: for mnist_fc's 784-input layers that was most of a one-box call)."""
         L, e, dt = len(params), self.err, self.dtype
         u = e.u
         coef = []
@@ -528,16 +550,18 @@ class DeepPoly(Domain):
         scalars = [5 * gamma(n0 + 2, dt) if self.sound else 0.0, e.compute_abs(n0), u]
         Ws = [p.W.contiguous() for p in params]
         bs = [p.b.contiguous() for p in params]
-        return ((ctypes.c_int32 * (L + 1))(n0, *(p.n_out for p in params)),
-                  (ctypes.c_int32 * L)(*(int(p.relu) for p in params)),
-                  (ctypes.c_void_p * L)(*(w.data_ptr() for w in Ws)),
-                  (ctypes.c_void_p * L)(*(b.data_ptr() for b in bs)),
-                  (ctypes.c_double * len(coef))(*coef), (ctypes.c_double * 3)(*scalars), Ws, bs)
+        dims = (ctypes.c_int32 * (L + 1))(n0, *(p.n_out for p in params))
+        W = (ctypes.c_void_p * L)(*(w.data_ptr() for w in Ws))
+        b = (ctypes.c_void_p * L)(*(b.data_ptr() for b in bs))
+        f32 = self.dtype == torch.float32
+        layout = native.Owned((lib.reach_deeppoly_layout_f32 if f32 else lib.reach_deeppoly_layout_f64)(L, dims, W, b),
+                              lib.reach_deeppoly_layout_free_f32 if f32 else lib.reach_deeppoly_layout_free_f64)
+        return (dims, (ctypes.c_int32 * L)(*(int(p.relu) for p in params)), W, b,
+                (ctypes.c_double * len(coef))(*coef), (ctypes.c_double * 3)(*scalars), layout, Ws, bs)
 
-    def _run_native(self, network: Network, box: Box, known=None) -> Result | None:
+    def _run_native(self, network: Network, box: Box, known=None, given=None, branching_scores=False, alpha=None,
+                    output_only=False) -> Result | None:
         """`run` in the native kernel, or None where it cannot run (then the torch code does)."""
-        from .. import native
-
         lib = native.library_for("DeepPoly(native=True)")
         if lib is None:
             return None
@@ -545,8 +569,8 @@ class DeepPoly(Domain):
         if lo.device.type != "cpu":
             return None
         params = network.params(self.dtype, lo.device)
-        dims, relu, W, b, coef, scalars, _, _ = _native_cache.get(params, self.sound,
-                                                                  lambda: self._native_arrays(params))
+        dims, relu, W, b, coef, scalars, layout, _, _ = _native_cache.get(
+            params, self.sound, lambda: self._native_arrays(lib, params))
         lo, hi = lo.contiguous(), hi.contiguous()
         B, L, n_out = lo.shape[0], len(params), params[-1].n_out
         zs = [(torch.empty(B, p.n_out, dtype=self.dtype), torch.empty(B, p.n_out, dtype=self.dtype)) for p in params]
@@ -555,29 +579,67 @@ class DeepPoly(Domain):
         chained = L > 1  # a one-layer network has no chain: its bounds are interval's, no linear bounds
         lin_A = torch.empty(B, 2 * n_out, lo.shape[1] if chained else 0, dtype=self.dtype)
         lin_a = torch.empty(B, 2 * n_out if chained else 0, dtype=self.dtype)
-        known_lo = known_hi = None
-        keep = []  # the known bounds in this dtype, alive through the call
+        keep = []  # what the pointers below name, alive through the call
+        extras = _NativeExtras(layout=layout.ptr)
+
+        def address(arr):
+            keep.append(arr)
+            return ctypes.addressof(arr)
+
         if known is not None:
-            known_lo, known_hi = (ctypes.c_void_p * L)(), (ctypes.c_void_p * L)()
-            for k, kb in enumerate(known[:L]):
-                if kb is None or k == L - 1:
+            k_lo, k_hi = self._per_layer_bounds(known, params, B, lo.device, keep, "known", skip_last=True)
+            extras.known_lo, extras.known_hi = address(k_lo), address(k_hi)
+        infeasible = torch.zeros(B, dtype=torch.uint8)
+        if given is not None:
+            g_lo, g_hi = self._per_layer_bounds(given, params, B, lo.device, keep, "given")
+            extras.given_lo, extras.given_hi = address(g_lo), address(g_hi)
+            extras.infeasible = infeasible.data_ptr()
+        scores = None
+        if branching_scores:
+            scores = [torch.zeros(B, p.n_out, dtype=self.dtype) if (p.relu and k < L - 1) else None
+                      for k, p in enumerate(params)]
+            extras.scores = address((ctypes.c_void_p * L)(*(0 if t is None else t.data_ptr() for t in scores)))
+        if alpha is not None:
+            slopes = (ctypes.c_void_p * L)()
+            for k, a in enumerate(alpha[:L]):
+                if a is None or not params[k].relu:
                     continue
-                g = Box(kb[0].to(lo.device), kb[1].to(lo.device), _check=False).to(self.dtype)  # rounded outward
-                pair = (g.lower.reshape(B, -1).contiguous(), g.upper.reshape(B, -1).contiguous())
-                if pair[0].shape[1] != params[k].n_out:
-                    raise ValueError(f"deeppoly: known[{k}] has {pair[0].shape[1]} neurons, layer {k} has {params[k].n_out}")
-                keep.append(pair)
-                known_lo[k], known_hi[k] = pair[0].data_ptr(), pair[1].data_ptr()
+                a = clamp_slopes(a.detach().to(device=lo.device, dtype=self.dtype)).expand(B, params[k].n_out).contiguous()
+                keep.append(a)
+                slopes[k] = a.data_ptr()
+            extras.alpha = address(slopes)
         fn = lib.reach_deeppoly_f32 if self.dtype == torch.float32 else lib.reach_deeppoly_f64
-        fn(B, L, dims, relu, W, b, coef, scalars, lo.data_ptr(), hi.data_ptr(), z_lo, z_hi, lin_A.data_ptr(),
-           lin_a.data_ptr(), known_lo, known_hi, int(self.sound) | (2 * int(self.refine_stable)),
-           torch.get_num_threads())
+        flags = int(self.sound) | (2 * int(self.refine_stable)) | (4 * int(output_only))
+        rc = fn(B, L, dims, relu, W, b, coef, scalars, lo.data_ptr(), hi.data_ptr(), z_lo, z_hi, lin_A.data_ptr(),
+                lin_a.data_ptr(), ctypes.byref(extras), flags, torch.get_num_threads())
+        if rc != 0:
+            raise RuntimeError(f"deeppoly: the native kernel refused its arguments (code {rc})")
         x_lo, x_hi = interval_relu(*zs[-1]) if params[-1].relu else zs[-1]
         res = Result(self.finish(x_lo, x_hi, batch_shape, empty), zs, Box(lo, hi, _check=False))
         res.extra["linear"] = (LinearBounds(-lin_A[:, n_out:], -lin_a[:, n_out:], lin_A[:, :n_out], lin_a[:, :n_out])
                                if chained else None)
-        res.extra["infeasible"] = torch.zeros(B, dtype=torch.bool)
+        res.extra["infeasible"] = infeasible.bool()
+        if scores is not None:
+            res.extra["branching_scores"] = scores
         return res
+
+    def _per_layer_bounds(self, bounds, params, B: int, device, keep: list, what: str, skip_last: bool = False):
+        """Per-layer (lower, upper) bounds as the kernel reads them: two arrays of L pointers, null
+        where a layer has none, each (B, n_k) in this dtype, rounded outward; the tensors go to
+        `keep`, which the caller holds through the call."""
+        L = len(params)
+        lo_p, hi_p = (ctypes.c_void_p * L)(), (ctypes.c_void_p * L)()
+        for k, kb in enumerate(bounds[:L]):
+            if kb is None or (skip_last and k == L - 1):
+                continue
+            g = Box(kb[0].to(device), kb[1].to(device), _check=False).to(self.dtype)  # rounded outward
+            n = params[k].n_out
+            if g.lower.shape[-1] != n:
+                raise ValueError(f"deeppoly: {what}[{k}] has {g.lower.shape[-1]} neurons, layer {k} has {n}")
+            pair = (g.lower.expand(B, n).contiguous(), g.upper.expand(B, n).contiguous())
+            keep.append(pair)
+            lo_p[k], hi_p[k] = pair[0].data_ptr(), pair[1].data_ptr()
+        return lo_p, hi_p
 
     # ------------------------------------------------------------------ entry point
     def run(self, network: Network, box: Box, given: list[LayerBounds | None] | None = None,
@@ -604,9 +666,8 @@ class DeepPoly(Domain):
         stable is not back-substituted (it keeps the interval bounds intersected with them; its
         ReLU is exact either way). Where the two would cross (rounding; a wrong `known`), the
         box keeps its own bounds."""
-        if (self.native and self.concretize_every_layer and given is None and alpha is None and lagrange is None
-                and not branching_scores and not output_only and box.lower.device.type == "cpu"):
-            res = self._run_native(network, box, known)
+        if self.native and self.concretize_every_layer and lagrange is None and box.lower.device.type == "cpu":
+            res = self._run_native(network, box, known, given, branching_scores, alpha, output_only)
             if res is not None:
                 return res
         lo, hi, batch_shape, empty = self.prepare(network, box)

@@ -32,6 +32,7 @@ import subprocess
 import tempfile
 import threading
 import warnings
+import weakref
 from collections import OrderedDict
 from pathlib import Path
 
@@ -41,7 +42,7 @@ SOURCES = (Path(__file__).with_name("interval.cpp"), Path(__file__).with_name("d
 HEADERS = (Path(__file__).with_name("parallel.h"), Path(__file__).with_name("vec.h"))  # included by the sources: part of the cache key
 FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-pthread", "-ffp-contract=fast", "-fno-fast-math")
 _ARCH_FLAGS = ("-march=native",)  # dropped, with a second try, where the compiler rejects it
-_VERSION = 1  # reach_native_version() of the library this code expects
+_VERSION = 2  # reach_native_version() of the library this code expects
 
 _lock = threading.Lock()
 _lib: ctypes.CDLL | None = None
@@ -152,8 +153,16 @@ def _declare(lib: ctypes.CDLL) -> None:
     for name in ("reach_deeppoly_f32", "reach_deeppoly_f64"):
         fn = getattr(lib, name)
         fn.restype = ctypes.c_int
-        fn.argtypes = [ctypes.c_int64, ctypes.c_int32, P, P, P, P, P, P, P, P, P, P, P, P, P, P, ctypes.c_int32,
+        fn.argtypes = [ctypes.c_int64, ctypes.c_int32, P, P, P, P, P, P, P, P, P, P, P, P, P, ctypes.c_int32,
                        ctypes.c_int32]
+    for name in ("reach_deeppoly_layout_f32", "reach_deeppoly_layout_f64"):
+        fn = getattr(lib, name)
+        fn.restype = P
+        fn.argtypes = [ctypes.c_int32, P, P, P]
+    for name in ("reach_deeppoly_layout_free_f32", "reach_deeppoly_layout_free_f64"):
+        fn = getattr(lib, name)
+        fn.restype = None
+        fn.argtypes = [P]
 
 
 def library() -> ctypes.CDLL | None:
@@ -205,3 +214,14 @@ class PerNetwork:
         while len(self._entries) > self.size:
             self._entries.popitem(last=False)
         return arrays
+
+
+class Owned:
+    """An object the library made (a network's weights laid out for a kernel: `reach_*_layout_*`),
+    freed with `free` once nothing refers to this."""
+
+    def __init__(self, ptr: int | None, free):
+        if not ptr:
+            raise MemoryError("reach: the native library could not allocate a weights layout")
+        self.ptr = ptr
+        self._free = weakref.finalize(self, free, ptr)

@@ -1,10 +1,11 @@
 // DeepPoly through a ReLU network, one box at a time: reach's native kernel.
 //
-// The formulas are reach/domains/deeppoly.py's (`DeepPoly.run` without given bounds, slopes,
-// multipliers or known bounds), operation for operation, for one box: per layer the interval
-// bounds from the previous layer's box intersected with plain interval propagation, then, from
-// the second layer on, the back-substitution chain for the neurons unstable in this box (every
-// neuron for the output layer), concretised on every earlier layer's box and the best kept,
+// The formulas are reach/domains/deeppoly.py's (`DeepPoly.run` with known and given bounds,
+// split constraints, slopes, branching scores and output-only calls; without multipliers),
+// operation for operation, for one box: per layer the interval bounds from the previous
+// layer's box intersected with plain interval propagation, then, from the second layer on, the
+// back-substitution chain for the neurons unstable in this box (every neuron for the output
+// layer), concretised on every earlier layer's box and the best kept, then the given bounds,
 // with the same rounding charges (the input and layer boxes' slack, the substitution error v,
 // 2u of each constant update and concretisation, outward roundings, the ReLU's upper line
 // rounded up). What differs from the torch code: the order of the additions inside each sum
@@ -24,6 +25,7 @@
 #include <cstdint>
 #include <cstring>
 #include <limits>
+#include <memory>
 #include <thread>
 #include <vector>
 
@@ -194,6 +196,46 @@ struct Coef {
     double box_rel, box_abs;      // x_{k+1}'s box slack: box_rel max(|lo|, |hi|) + box_abs
 };
 
+// The weights laid out for the loops, built once per network (reach_deeppoly_layout_*) or per call.
+template <typename T>
+struct Layout {
+    std::vector<std::vector<T>> Wp;  // W[k] with rows padded to padded(n_in) (zeros)
+    std::vector<std::vector<T>> WTp;  // W[k] transposed, rows padded to padded(n_out) (zeros)
+    std::vector<std::vector<T>> AWTp;  // |W[k]| transposed, the same layout
+    std::vector<std::vector<T>> bp, abp;  // b[k] and |b[k]| padded to padded(n_out) (zeros)
+};
+
+template <typename T>
+Layout<T>* make_layout(int L, const int32_t* dims, const T* const* W, const T* const* b) {
+    Layout<T>* lay = new Layout<T>();
+    lay->Wp.resize(L);
+    lay->WTp.resize(L);
+    lay->AWTp.resize(L);
+    lay->bp.resize(L);
+    lay->abp.resize(L);
+    for (int k = 0; k < L; ++k) {
+        const int n_in = dims[k], n_out = dims[k + 1], p = padded<T>(n_in), po = padded<T>(n_out);
+        lay->Wp[k].assign(size_t(n_out) * p, T(0));
+        for (int j = 0; j < n_out; ++j)
+            std::memcpy(lay->Wp[k].data() + size_t(j) * p, W[k] + size_t(j) * n_in, sizeof(T) * n_in);
+        lay->WTp[k].assign(size_t(n_in) * po, T(0));
+        lay->AWTp[k].assign(size_t(n_in) * po, T(0));
+        lay->bp[k].assign(po, T(0));
+        lay->abp[k].assign(po, T(0));
+        for (int j = 0; j < n_out; ++j) {
+            lay->bp[k][j] = b[k][j];
+            lay->abp[k][j] = absval(b[k][j]);
+        }
+        for (int j = 0; j < n_out; ++j)
+            for (int i = 0; i < n_in; ++i) {
+                const T w = W[k][size_t(j) * n_in + i];
+                lay->WTp[k][size_t(i) * po + j] = w;
+                lay->AWTp[k][size_t(i) * po + j] = absval(w);
+            }
+    }
+    return lay;
+}
+
 template <typename T>
 struct Net {
     int64_t B;
@@ -215,10 +257,13 @@ struct Net {
     T* lin_a;  // (B, 2 n_L)
     const T* const* known_lo;  // null, or L entries (B, n_k) each, null where not known: bounds proved before
     const T* const* known_hi;
-    std::vector<std::vector<T>> Wp;  // W[k] with rows padded to padded(n_in) (zeros)
-    std::vector<std::vector<T>> WTp;  // W[k] transposed, rows padded to padded(n_out) (zeros)
-    std::vector<std::vector<T>> AWTp;  // |W[k]| transposed, the same layout
-    std::vector<std::vector<T>> bp, abp;  // b[k] and |b[k]| padded to padded(n_out) (zeros)
+    const T* const* given_lo;  // null, or L entries (B, n_k) each, null where none: bounds or split constraints
+    const T* const* given_hi;
+    uint8_t* infeasible;       // (B,): 1 where given bounds crossed (no input satisfies them); with given only
+    T* const* scores;          // null, or L entries (B, n_k), null where not wanted: BaBSR's intercept scores
+    const T* const* alpha;     // null, or L entries (B, n_k), null where not given: lower slopes in [0, 1]
+    bool output_only;          // back-substitute the output layer only (hidden layers: interval and given)
+    const Layout<T>* lay;      // the weights as the loops read them
 };
 
 template <typename T>
@@ -226,7 +271,7 @@ struct Scratch {
     // per layer, this box: z bounds, relaxation, x_{k+1}'s box vectors, the substitution constants
     std::vector<std::vector<T>> zl, zh, su, tu, sl, lower, upper, cneg, cpos;
     std::vector<T> xl, xh, il, ih, mag, eps, izl, izh, imag, in_lower, in_upper;
-    std::vector<T> lam, M, a, best, work;
+    std::vector<T> lam, M, a, best, work, score, alpha;
     std::vector<int> rows;
     std::vector<std::vector<int>> live;  // per layer: the neurons not dead in this box (M's nonzero columns)
     std::vector<int> n_live;
@@ -320,7 +365,7 @@ void backsubstitute(const Net<T>& net, Scratch<T>& s, int k, int R, bool keep_li
     typedef typename BitsOf<T>::V V;
     constexpr int VL = lanes<T>();
     const int nk_in = net.dims[k], pk = padded<T>(nk_in);
-    const T* Wk = net.Wp[k].data();
+    const T* Wk = net.lay->Wp[k].data();
     const T* bk = net.b[k];
     const T two_u = T(2 * net.u);
     const int R2 = 2 * R;
@@ -361,14 +406,21 @@ void backsubstitute(const Net<T>& net, Scratch<T>& s, int k, int R, bool keep_li
         const T* cp = s.cpos[i].data();
         const T* lw = s.lower[i].data();
         const T* uw = s.upper[i].data();
+        // BaBSR's intercept score of layer i (deeppoly.py _backsubstitute `scores`): what the upper
+        // lines' intercepts mu cost the lower bounds, sum over the negated rows of Lambda+ mu
+        T* sc = (keep_linear && relu && net.scores != nullptr && net.scores[i] != nullptr) ? s.score.data() : nullptr;
+        const T* tu = s.tu[i].data();
+        if (sc != nullptr) std::fill(sc, sc + po, T(0));
         for (int r = 0; r < R2; ++r) {
             const T* lr = lam + size_t(r) * po;
             T* Mr = M + size_t(r) * po;
             V s1 = zero, s2 = zero, c1 = zero, c2 = zero;
+            const bool scored = sc != nullptr && r >= R;
             for (int j = 0; j < po; j += VL) {
                 const V l = load(lr + j);
                 const V P = (l < 0) ? zero : l;  // clamp(min=0)
                 const V N = (l > 0) ? zero : l;  // clamp(max=0)
+                if (scored) store(sc + j, load(sc + j) + P * load(tu + j));
                 s1 += N * load(cn + j);
                 s2 += P * load(cp + j);
                 if (concretise) {
@@ -385,8 +437,9 @@ void backsubstitute(const Net<T>& net, Scratch<T>& s, int k, int R, bool keep_li
             if (net.sound) an = an + two_u * (absval(ar) + absval(t1) + absval(t2));
             a[r] = an;
         }
+        if (sc != nullptr) std::memcpy(net.scores[i] + box * n_out, sc, sizeof(T) * n_out);
         // lam = M W_i: (R2, n_in), two rows at a time (sharing W's loads), over the live columns
-        const T* Wi = net.Wp[i].data();
+        const T* Wi = net.lay->Wp[i].data();
         const int* cols = s.live[i].data();
         const int n_cols = s.n_live[i];
         int r = 0;
@@ -428,12 +481,38 @@ void box_vectors(const T* xl, const T* xh, int n, double rel, double ab, bool so
     }
 }
 
+// An infeasible box's outputs from layer k on: zeros (finite; the caller reads `infeasible`).
+template <typename T>
+void clear_box(const Net<T>& net, int k, int64_t bx) {
+    const int L = net.L, n0 = net.dims[0], nL = net.dims[L];
+    for (int q = k; q < L; ++q) {
+        const int n = net.dims[q + 1];
+        std::fill(net.z_lo[q] + bx * n, net.z_lo[q] + (bx + 1) * n, T(0));
+        std::fill(net.z_hi[q] + bx * n, net.z_hi[q] + (bx + 1) * n, T(0));
+    }
+    if (L > 1) {
+        std::fill(net.lin_A + bx * 2 * nL * size_t(n0), net.lin_A + (bx + 1) * 2 * nL * size_t(n0), T(0));
+        std::fill(net.lin_a + bx * 2 * size_t(nL), net.lin_a + (bx + 1) * 2 * size_t(nL), T(0));
+    }
+    if (net.scores != nullptr)
+        for (int q = 0; q < L; ++q)
+            if (net.scores[q] != nullptr) {
+                const int n = net.dims[q + 1];
+                std::fill(net.scores[q] + bx * n, net.scores[q] + (bx + 1) * n, T(0));
+            }
+}
+
 template <typename T>
 void run_boxes(const Net<T>& net, reach_native::Chunks& next) {
     const int L = net.L;
     int width = 0;
     for (int k = 0; k <= L; ++k) width = std::max(width, int(net.dims[k]));
-    Scratch<T> s;
+    // per thread, kept between calls: fresh buffers of this size cost page faults at every call
+    // (mnist_fc's 784-input layers: most of a one-box call). Every buffer is re-assigned below,
+    // so a call starts from the same zeros as with new ones.
+    static thread_local Scratch<T> s;
+    int rows_max = 1;  // the most rows a chain has: the neurons of a layer from the second on
+    for (int k = 1; k < L; ++k) rows_max = std::max(rows_max, int(net.dims[k + 1]));
     const int pw = padded<T>(width);
     for (auto* v : {&s.zl, &s.zh, &s.su, &s.tu, &s.sl, &s.lower, &s.upper, &s.cneg, &s.cpos}) {
         v->resize(L);
@@ -441,11 +520,13 @@ void run_boxes(const Net<T>& net, reach_native::Chunks& next) {
     }
     for (auto* v : {&s.xl, &s.xh, &s.il, &s.ih, &s.mag, &s.eps, &s.izl, &s.izh, &s.imag, &s.in_lower, &s.in_upper})
         v->assign(pw, T(0));
-    s.lam.assign(size_t(2) * width * pw + lanes<T>(), T(0));
-    s.M.assign(size_t(2) * width * pw + lanes<T>(), T(0));
-    s.a.assign(size_t(2) * width, T(0));
-    s.best.assign(size_t(2) * width, T(0));
+    s.lam.assign(size_t(2) * rows_max * pw + lanes<T>(), T(0));
+    s.M.assign(size_t(2) * rows_max * pw + lanes<T>(), T(0));
+    s.a.assign(size_t(2) * rows_max, T(0));
+    s.best.assign(size_t(2) * rows_max, T(0));
     s.work.assign(size_t(6) * pw, T(0));
+    s.score.assign(pw, T(0));
+    s.alpha.assign(pw, T(0));
     s.rows.assign(width, 0);
     s.live.resize(L);
     for (int k = 0; k < L; ++k) s.live[k].assign(net.dims[k + 1], 0);
@@ -467,13 +548,13 @@ void run_boxes(const Net<T>& net, reach_native::Chunks& next) {
             const bool relu = net.relu[k] != 0, last = k == L - 1;
             T* zl = s.zl[k].data();
             T* zh = s.zh[k].data();
-            affine_interval(net.WTp[k].data(), net.AWTp[k].data(), net.bp[k].data(), net.abp[k].data(), n_in, n_out,
+            affine_interval(net.lay->WTp[k].data(), net.lay->AWTp[k].data(), net.lay->bp[k].data(), net.lay->abp[k].data(), n_in, n_out,
                             s.xl.data(), s.xh.data(), T(cf.layer_rel), T(cf.layer_abs), net.sound, s.work.data(),
                             s.mag.data(), zl, zh);
             for (int j = 0; j < n_out; ++j)  // net_abs > 0 exactly when the layer is evaluated (and sound)
                 s.eps[j] = cf.net_abs > 0 ? T(cf.net_rel) * s.mag[j] + T(cf.net_abs) : T(0);
             if (tightened) {  // plain interval propagation alongside (the same box until a chain tightened one)
-                affine_interval(net.WTp[k].data(), net.AWTp[k].data(), net.bp[k].data(), net.abp[k].data(), n_in,
+                affine_interval(net.lay->WTp[k].data(), net.lay->AWTp[k].data(), net.lay->bp[k].data(), net.lay->abp[k].data(), n_in,
                                 n_out, s.il.data(), s.ih.data(), T(cf.layer_rel), T(cf.layer_abs), net.sound,
                                 s.work.data(), s.imag.data(), s.izl.data(), s.izh.data());
                 for (int j = 0; j < n_out; ++j) {
@@ -503,7 +584,7 @@ void run_boxes(const Net<T>& net, reach_native::Chunks& next) {
                     }
                 tightened = tightened || changed;
             }
-            if (k > 0) {
+            if (k > 0 && (last || !net.output_only)) {
                 const bool every = last || !relu || net.refine_stable;
                 int R = 0;
                 for (int j = 0; j < n_out; ++j)
@@ -517,6 +598,31 @@ void run_boxes(const Net<T>& net, reach_native::Chunks& next) {
                         zl[j] = tmax(zl[j], -s.best[R + r]);
                     }
                 }
+            }
+            if (net.given_lo != nullptr && net.given_lo[k] != nullptr) {
+                // known bounds or split constraints (deeppoly.py `given`): intersected in after the
+                // chain, before the relaxation; where they cross, no input of the box satisfies
+                // them: the box is infeasible, its bounds 0 from here on, its chain not computed
+                const T* gl = net.given_lo[k] + bx * n_out;
+                const T* gh = net.given_hi[k] + bx * n_out;
+                bool crossed = false;
+                for (int j = 0; j < n_out; ++j) {
+                    zl[j] = tmax(zl[j], gl[j]);
+                    zh[j] = tmin(zh[j], gh[j]);
+                    crossed = crossed || zl[j] > zh[j];
+                }
+                if (crossed) {
+                    net.infeasible[bx] = 1;
+                    clear_box(net, k, bx);
+                    break;
+                }
+                if (k > 0)
+                    tightened = true;  // as the torch code: the interval chain goes on alongside
+                else
+                    for (int j = 0; j < n_out; ++j) {  // layer 0's given bounds start the interval chain too
+                        s.izl[j] = zl[j];
+                        s.izh[j] = zh[j];
+                    }
             }
             std::memcpy(net.z_lo[k] + bx * n_out, zl, sizeof(T) * n_out);
             std::memcpy(net.z_hi[k] + bx * n_out, zh, sizeof(T) * n_out);
@@ -542,10 +648,14 @@ void run_boxes(const Net<T>& net, reach_native::Chunks& next) {
             T* uw = s.upper[k].data();
             T* cn = s.cneg[k].data();
             T* cp = s.cpos[k].data();
-            const T* bk = net.bp[k].data();
+            const T* bk = net.lay->bp[k].data();
             const V zero = V{}, one_v = V{} + T(1);
             IV lane;
             for (int t = 0; t < VL; ++t) lane[t] = t;
+            // given lower slopes of this layer's unstable neurons (deeppoly.py `alpha`, already
+            // in [0, 1]), copied into a padded row for the vector loop
+            const bool sloped = relu && net.alpha != nullptr && net.alpha[k] != nullptr;
+            if (sloped) std::memcpy(s.alpha.data(), net.alpha[k] + bx * n_out, sizeof(T) * n_out);
             for (int j = 0; j < po; j += VL) {
                 const IV valid = (lane + j) < n_out;
                 const V l = vload<T>(zl + j), h = vload<T>(zh + j);
@@ -563,7 +673,7 @@ void run_boxes(const Net<T>& net, reach_native::Chunks& next) {
                     }
                     a = unstable ? su_ : one;
                     t = unstable ? tu_ : zero;
-                    b = unstable ? ((h > -l) ? one_v : zero) : one;
+                    b = unstable ? (sloped ? vload<T>(s.alpha.data() + j) : ((h > -l) ? one_v : zero)) : one;
                 }
                 vstore<T>(su + j, valid ? a : zero);
                 vstore<T>(tu + j, valid ? t : zero);
@@ -606,44 +716,40 @@ void run_boxes(const Net<T>& net, reach_native::Chunks& next) {
 template <typename T>
 int run(Net<T>& net, int threads) {
     if (net.B <= 0) return 0;
-    net.Wp.resize(net.L);
-    net.WTp.resize(net.L);
-    net.AWTp.resize(net.L);
-    net.bp.resize(net.L);
-    net.abp.resize(net.L);
-    for (int k = 0; k < net.L; ++k) {
-        const int n_in = net.dims[k], n_out = net.dims[k + 1], p = padded<T>(n_in);
-        net.Wp[k].assign(size_t(n_out) * p, T(0));
-        for (int j = 0; j < n_out; ++j)
-            std::memcpy(net.Wp[k].data() + size_t(j) * p, net.W[k] + size_t(j) * n_in, sizeof(T) * n_in);
-        const int po = padded<T>(n_out);
-        net.WTp[k].assign(size_t(n_in) * po, T(0));
-        net.AWTp[k].assign(size_t(n_in) * po, T(0));
-        net.bp[k].assign(po, T(0));
-        net.abp[k].assign(po, T(0));
-        for (int j = 0; j < n_out; ++j) {
-            net.bp[k][j] = net.b[k][j];
-            net.abp[k][j] = absval(net.b[k][j]);
-        }
-        for (int j = 0; j < n_out; ++j)
-            for (int i = 0; i < n_in; ++i) {
-                const T w = net.W[k][size_t(j) * n_in + i];
-                net.WTp[k][size_t(i) * po + j] = w;
-                net.AWTp[k][size_t(i) * po + j] = absval(w);
-            }
+    std::unique_ptr<Layout<T>> own;
+    if (net.lay == nullptr) {
+        own.reset(make_layout<T>(net.L, net.dims, net.W, net.b));
+        net.lay = own.get();
     }
     threads = int(std::max<int64_t>(1, std::min<int64_t>(threads, net.B / 64)));
     reach_native::share(net.B, 32, threads, [&](reach_native::Chunks& next) { run_boxes(net, next); });
     return 0;
 }
 
+// What a call may add to the box: bounds proved before, given bounds or constraints, the scores
+// wanted, the layout of the weights (each pointer null where absent).
+template <typename T>
+struct Extras {
+    const T* const* known_lo;
+    const T* const* known_hi;
+    const T* const* given_lo;
+    const T* const* given_hi;
+    uint8_t* infeasible;
+    T* const* scores;
+    const T* const* alpha;
+    const void* layout;
+};
+
 template <typename T>
 int entry(int64_t B, int32_t L, const int32_t* dims, const int32_t* relu, const T* const* W, const T* const* b,
           const double* coef, const double* scalars, const T* lo, const T* hi, T* const* z_lo, T* const* z_hi,
-          T* lin_A, T* lin_a, const T* const* known_lo, const T* const* known_hi, int32_t flags, int32_t threads) {
+          T* lin_A, T* lin_a, const Extras<T>* x, int32_t flags, int32_t threads) {
     // coef: 11 doubles per layer (Coef's fields in order); scalars: in_box_rel, in_box_abs, u
+    if (x->given_lo != nullptr && x->infeasible == nullptr) return 1;
     Net<T> net{B, L, dims, relu, W, b, reinterpret_cast<const Coef*>(coef), scalars[0], scalars[1], scalars[2],
-               (flags & 1) != 0, (flags & 2) != 0, lo, hi, z_lo, z_hi, lin_A, lin_a, known_lo, known_hi, {}, {}, {}, {}, {}};
+               (flags & 1) != 0, (flags & 2) != 0, lo, hi, z_lo, z_hi, lin_A, lin_a, x->known_lo, x->known_hi,
+               x->given_lo, x->given_hi, x->infeasible, x->scores, x->alpha, (flags & 4) != 0,
+               static_cast<const Layout<T>*>(x->layout)};
     return run(net, threads);
 }
 
@@ -653,20 +759,31 @@ static_assert(sizeof(Coef) == 11 * sizeof(double), "Coef is 11 doubles");
 
 extern "C" {
 
+void* reach_deeppoly_layout_f32(int32_t L, const int32_t* dims, const float* const* W, const float* const* b) {
+    return make_layout<float>(L, dims, W, b);
+}
+
+void* reach_deeppoly_layout_f64(int32_t L, const int32_t* dims, const double* const* W, const double* const* b) {
+    return make_layout<double>(L, dims, W, b);
+}
+
+void reach_deeppoly_layout_free_f32(void* p) { delete static_cast<Layout<float>*>(p); }
+
+void reach_deeppoly_layout_free_f64(void* p) { delete static_cast<Layout<double>*>(p); }
+
 int reach_deeppoly_f32(int64_t B, int32_t L, const int32_t* dims, const int32_t* relu, const float* const* W,
                        const float* const* b, const double* coef, const double* scalars, const float* lo,
                        const float* hi, float* const* z_lo, float* const* z_hi, float* lin_A, float* lin_a,
-                       const float* const* known_lo, const float* const* known_hi, int32_t flags, int32_t threads) {
-    return entry<float>(B, L, dims, relu, W, b, coef, scalars, lo, hi, z_lo, z_hi, lin_A, lin_a, known_lo, known_hi,
-                        flags, threads);
+                       const void* extras, int32_t flags, int32_t threads) {
+    return entry<float>(B, L, dims, relu, W, b, coef, scalars, lo, hi, z_lo, z_hi, lin_A, lin_a,
+                        static_cast<const Extras<float>*>(extras), flags, threads);
 }
 
 int reach_deeppoly_f64(int64_t B, int32_t L, const int32_t* dims, const int32_t* relu, const double* const* W,
                        const double* const* b, const double* coef, const double* scalars, const double* lo,
                        const double* hi, double* const* z_lo, double* const* z_hi, double* lin_A, double* lin_a,
-                       const double* const* known_lo, const double* const* known_hi, int32_t flags,
-                       int32_t threads) {
-    return entry<double>(B, L, dims, relu, W, b, coef, scalars, lo, hi, z_lo, z_hi, lin_A, lin_a, known_lo, known_hi,
-                         flags, threads);
+                       const void* extras, int32_t flags, int32_t threads) {
+    return entry<double>(B, L, dims, relu, W, b, coef, scalars, lo, hi, z_lo, z_hi, lin_A, lin_a,
+                         static_cast<const Extras<double>*>(extras), flags, threads);
 }
 }

@@ -195,8 +195,8 @@ int run(Net<T>& net, int threads) {
 
 extern "C" {
 
-// The kernel's interface version: reach/native.py refuses a library that reports another.
-int reach_native_version() { return 1; }
+// The kernels' interface version: reach/native/__init__.py refuses a library that reports another.
+int reach_native_version() { return 2; }
 
 int reach_interval_f32(int64_t B, int32_t L, const int32_t* dims, const int32_t* relu, const float* const* W,
                        const float* const* b, const double* rel, const double* abs_, const float* lo,

@@ -251,24 +251,120 @@ def test_native_deeppoly_charges_the_rounding_terms(dtype):
 
 @needs_native
 def test_native_deeppoly_leaves_what_it_does_not_compute_to_the_torch_code(monkeypatch):
-    """Given bounds, branching scores and output-only calls run the torch code (their results must
-    be the eager ones exactly); plain calls and calls with known bounds run the kernel."""
+    """Calls with multipliers (`lagrange`) run the torch code (their results must be the eager
+    ones exactly); plain calls and calls with known or given bounds, branching scores, slopes or
+    output only run the kernel."""
     from reach.domains import deeppoly as deeppoly_module
 
     net = random_network([5, 12, 12, 3], seed=1)
     box = _batch(5, 20, seed=0, scale=0.5)
     calls = []
     real = deeppoly_module.DeepPoly._run_native
-    monkeypatch.setattr(deeppoly_module.DeepPoly, "_run_native", lambda self, n, b, known=None: calls.append(1) or real(self, n, b, known))
+    monkeypatch.setattr(deeppoly_module.DeepPoly, "_run_native",
+                        lambda self, *a, **kw: calls.append(1) or real(self, *a, **kw))
     eager, fast = _deeppoly_pair(torch.float64)
-    given_bounds = [None, (torch.full((20, 12), -1.0, dtype=torch.float64), torch.full((20, 12), 1.0, dtype=torch.float64)), None]
-    for kw in ({"given": given_bounds}, {"branching_scores": True}, {"output_only": True}):
-        a, b = eager.run(net, box, **kw), fast.run(net, box, **kw)
-        assert torch.equal(a.output.lower, b.output.lower) and torch.equal(a.output.upper, b.output.upper)
+    lagrange = [torch.zeros(20, 3, 12, dtype=torch.float64), torch.zeros(20, 3, 12, dtype=torch.float64), None]
+    a, b = eager.run(net, box, lagrange=lagrange), fast.run(net, box, lagrange=lagrange)
+    assert torch.equal(a.output.lower, b.output.lower) and torch.equal(a.output.upper, b.output.upper)
     assert calls == []
-    fast.run(net, box)
-    fast.run(net, box, known=given_bounds)
-    assert calls == [1, 1]
+    given_bounds = [None, (torch.full((20, 12), -1.0, dtype=torch.float64), torch.full((20, 12), 1.0, dtype=torch.float64)), None]
+    alpha = [torch.full((20, 12), 0.5, dtype=torch.float64), None, None]
+    for kw in ({}, {"known": given_bounds}, {"given": given_bounds}, {"branching_scores": True}, {"alpha": alpha},
+               {"output_only": True}):
+        fast.run(net, box, **kw)
+    assert calls == [1] * 6
+
+
+@needs_native
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_native_deeppoly_takes_slopes_and_output_only_as_the_torch_code(dtype):
+    """reach.relu_bab's hidden-layer pass: given lower slopes (any values: clamped to [0, 1], NaN
+    to 0) on some layers, the output layer alone back-substituted over given hidden bounds."""
+    net = random_network([6, 40, 40, 40, 3], seed=8)
+    box = _batch(6, 30, seed=5, scale=0.5)
+    eager, fast = _deeppoly_pair(dtype)
+    g = torch.Generator().manual_seed(2)
+    alpha = [torch.rand(30, 40, generator=g, dtype=torch.float64) * 1.4 - 0.2, None,
+             torch.rand(40, generator=g, dtype=torch.float64), None]
+    alpha[0][0, :5] = torch.nan
+    hidden = [(l - 0.01, h + 0.01) for l, h in eager.run(net, box).layer_bounds[:-1]] + [None]
+    for kw in ({"alpha": alpha}, {"output_only": True, "given": hidden}, {"alpha": alpha, "output_only": True}):
+        a, b = eager.run(net, box, **kw), fast.run(net, box, **kw)
+        for (al, ah), (bl, bh) in zip(a.layer_bounds, b.layer_bounds):
+            assert _close(al, bl, dtype, 200) and _close(ah, bh, dtype, 200), kw
+        la, lb = a.extra["linear"], b.extra["linear"]
+        assert _close(la.lower_A, lb.lower_A, dtype, 200) and _close(la.upper_b, lb.upper_b, dtype, 200)
+    plain, sloped = fast.run(net, box), fast.run(net, box, alpha=alpha)
+    assert not torch.equal(plain.output.lower, sloped.output.lower)  # the slopes were used
+    x = box.lower + (box.upper - box.lower) * torch.rand(200, *box.lower.shape, generator=g, dtype=torch.float64)
+    for d in (torch.float32, torch.float64):  # sound for any slopes: sampled points of every box inside
+        y = net(x.to(d)).double()
+        assert (y >= sloped.output.lower.double()).all() and (y <= sloped.output.upper.double()).all()
+
+
+def _split_constraints(net, box: Box, seed: int):
+    """Per hidden layer, ReLU split constraints as reach.relu_bab makes them, on a tenth of the
+    neurons (the rest free, (-inf, inf)): active [0, inf) or inactive (-inf, 0]. For the even
+    boxes the phases of the box's centre (so some input satisfies them), for the odd ones random
+    phases (mostly none does)."""
+    g = torch.Generator().manual_seed(seed)
+    B = box.lower.shape[0]
+    h = (box.lower + box.upper) / 2
+    given = []
+    for layer in net.layers:
+        z = h @ layer.W.t() + layer.b
+        h = torch.relu(z) if layer.relu else z
+        if not layer.relu:
+            given.append(None)
+            continue
+        n = layer.W.shape[0]
+        own = torch.where(z >= 0, 1, -1)
+        drawn = torch.randint(0, 2, (B, n), generator=g) * 2 - 1
+        phase = torch.where((torch.arange(B) % 2 == 0)[:, None], own, drawn)
+        phase = phase * (torch.rand(B, n, generator=g) < 0.1)
+        given.append((torch.where(phase > 0, 0.0, -torch.inf).double(), torch.where(phase < 0, 0.0, torch.inf).double()))
+    return given
+
+
+@needs_native
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("name", ["15-32-32-5", "5-(6x50)-5"])
+def test_native_deeppoly_takes_split_constraints_and_gives_branching_scores_as_the_torch_code(name, dtype):
+    """reach.relu_bab's calls: split constraints (`given`) intersected in after each layer's chain,
+    a box whose constraints cross marked infeasible (the same boxes as the torch code's), and
+    BaBSR's intercept scores per hidden layer: the eager values up to the order of the sums, on
+    every feasible box; and sound, like every bound here, on points that satisfy the constraints."""
+    net = random_network(NETWORKS[name], seed=5)
+    width = max(NETWORKS[name])
+    eager, fast = _deeppoly_pair(dtype)
+    box = _batch(net.input_dim, 40, seed=2, scale=0.5)
+    given = _split_constraints(net, box, seed=1)
+    a = eager.run(net, box, given=given, branching_scores=True)
+    b = fast.run(net, box, given=given, branching_scores=True)
+    assert torch.equal(a.extra["infeasible"], b.extra["infeasible"])
+    ok = ~b.extra["infeasible"]
+    assert 0 < int(ok.sum()) < 40  # some boxes of each kind
+    for (al, ah), (bl, bh) in zip(a.layer_bounds, b.layer_bounds):
+        assert _close(al[ok], bl[ok], dtype, 4 * width) and _close(ah[ok], bh[ok], dtype, 4 * width)
+    sa, sb = a.extra["branching_scores"], b.extra["branching_scores"]
+    assert len(sa) == len(sb) == len(net.layers) and sa[-1] is None and sb[-1] is None
+    for x, y in zip(sa[:-1], sb[:-1]):
+        assert x.shape == y.shape and _close(x[ok], y[ok], dtype, 4 * width)
+    assert any(bool((y[ok] > 0).any()) for y in sb[:-1])
+    # sound: points of each feasible box whose pre-activations satisfy its constraints
+    g = torch.Generator().manual_seed(7)
+    for i in torch.nonzero(ok).flatten()[:10].tolist():
+        lo, hi = box.lower[i], box.upper[i]
+        x = lo + (hi - lo) * torch.rand(4000, lo.numel(), generator=g, dtype=torch.float64)
+        keep = torch.ones(len(x), dtype=torch.bool)
+        h = x
+        for layer, gk in zip(net.layers, given):
+            z = h @ layer.W.t() + layer.b
+            if gk is not None:
+                keep &= ((z >= gk[0][i]) & (z <= gk[1][i])).all(dim=1)
+            h = torch.relu(z) if layer.relu else z
+        y = h[keep]
+        assert (y >= b.output.lower[i].double()).all() and (y <= b.output.upper[i].double()).all()
 
 
 @needs_native

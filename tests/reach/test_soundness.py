@@ -173,6 +173,29 @@ def test_deeppoly_shared_first_step_is_m_times_w():
     assert not torch.allclose(_shared_relu_step(P, N, swapped, W, None), explicit, rtol=1e-6, atol=1e-6)
 
 
+def test_deeppoly_takes_the_shared_first_step_for_narrow_layers_only(monkeypatch):
+    """The shared step does twice the multiply-adds of forming M and builds Q (2n, 2R, n_in)
+    first: for layers of more than 64 inputs (mnist_fc's 784 and 256: 15x slower at 16 boxes) the
+    chain forms M, whatever the batch; narrow layers in batches of 16 or more take it. Either
+    way the bounds are the same up to rounding."""
+    from reach.domains import deeppoly as deeppoly_module
+
+    real, taken = deeppoly_module._shared_relu_step, []
+    monkeypatch.setattr(deeppoly_module, "_shared_relu_step", lambda *a: taken.append(a[3].shape) or real(*a))
+    for widths, expect in (([100, 80, 80, 3], False), ([10, 30, 30, 3], True)):
+        net = random_network(widths, seed=1)
+        g = torch.Generator().manual_seed(0)
+        c = torch.randn(20, widths[0], generator=g, dtype=torch.float64)
+        batch = Box(c - 0.05, c + 0.05)
+        taken.clear()
+        together = bounds(net, batch, "deeppoly")
+        assert bool(taken) == expect, (widths, taken)
+        alone = [bounds(net, Box(c[i] - 0.05, c[i] + 0.05), "deeppoly") for i in range(3)]
+        for i, one in enumerate(alone):
+            assert torch.allclose(together.lower[i], one.lower, rtol=1e-9, atol=1e-9)
+            assert torch.allclose(together.upper[i], one.upper, rtol=1e-9, atol=1e-9)
+
+
 @settings(max_examples=examples(300))
 @given(network_and_box(max_depth=4, max_width=64))
 def test_deeppoly_is_sound_on_random_networks_in_batches(case):
