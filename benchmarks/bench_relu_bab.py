@@ -1,9 +1,10 @@
 """ReLU branch and bound (`reach.check(split="relu")`) on mnist_fc instances, as shipped and with
 each of its bound improvements switched off: subdomains created, seconds, verdict and the share
-of the search tree closed (`stats["closed"]`), per instance and variant.
+of the search tree closed (`stats["closed"]`), per instance, variant and domain.
 
     python3 benchmarks/bench_relu_bab.py [--timeout 100] [--threads 1] [--out JSON]
                                          [--variants shipped,no inherit] [--instances 256x4/prop_8_0.03]
+                                         [--domains deeppoly,deeppoly-native]
 
 Each instance's first input box and its property, from $VNNCOMP2022_DIR/mnist_fc (default
 ../shared/data/vnncomp2022/mnist_fc), as `verify vnnlib` reads them; the search alone, without
@@ -12,7 +13,8 @@ verify's time split between a proving and a falsifying run. Variants (keyword ar
 (warm_start=False), "no inherit" (inherit_bounds=False: children do not start from their
 parent's hidden-layer bounds) and "plain" (optimise=20, optimise_hidden=0, warm_start=False,
 inherit_bounds=False: the search as it was before c975c1d, except that its choices now run in
-float32).
+float32). Domains: those ReLU splitting takes (reach.bab.RELU_DOMAINS; default deeppoly-native,
+verify's default: its split-constrained bounds and branching scores in the C++ kernel).
 Prints a table and writes JSON (default benchmarks/results/relu_bab.json) with the commit.
 """
 
@@ -33,6 +35,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import reach  # noqa: E402
 from bench_vnncomp import commit, data_dir  # noqa: E402
 from reach.files import atomic_write_text  # noqa: E402
+from reach.bab import RELU_DOMAINS  # noqa: E402
 from reach.onnx import load_onnx  # noqa: E402
 from reach.vnnlib import read_vnnlib  # noqa: E402
 
@@ -50,13 +53,17 @@ def main(argv=None) -> int:
     ap.add_argument("--variants", help=f"comma-separated subset of: {', '.join(VARIANTS)} (default: all)")
     ap.add_argument("--instances", help="comma-separated MODEL/PROPERTY subset of: "
                                         f"{', '.join(m + '/' + p for m, p in INSTANCES)} (default: all)")
+    ap.add_argument("--domains", default="deeppoly-native",
+                    help=f"comma-separated subset of: {', '.join(RELU_DOMAINS)} (default deeppoly-native)")
     args = ap.parse_args(argv)
     variants = list(VARIANTS) if args.variants is None else [v.strip() for v in args.variants.split(",")]
     names = [m + "/" + p for m, p in INSTANCES]
     instances = names if args.instances is None else [i.strip() for i in args.instances.split(",")]
-    bad = [v for v in variants if v not in VARIANTS] + [i for i in instances if i not in names]
+    domains = [d.strip() for d in args.domains.split(",")]
+    bad = ([v for v in variants if v not in VARIANTS] + [i for i in instances if i not in names]
+           + [d for d in domains if d not in RELU_DOMAINS])
     if bad:
-        print(f"unknown variant or instance: {', '.join(bad)}", file=sys.stderr)
+        print(f"unknown variant, instance or domain: {', '.join(bad)}", file=sys.stderr)
         return 2
     if args.timeout <= 0 or args.threads < 1:
         print(f"--timeout must be > 0 and --threads >= 1, got {args.timeout} and {args.threads}", file=sys.stderr)
@@ -67,22 +74,24 @@ def main(argv=None) -> int:
         return 2
     torch.set_num_threads(args.threads)
     code_version, load0, rows = commit(), os.getloadavg(), []
-    print(f"{'instance':<22} {'variant':<10} {'verdict':<9} {'subdomains':>10} {'seconds':>8} {'closed':>7}")
+    print(f"{'instance':<22} {'variant':<10} {'domain':<15} {'verdict':<9} {'subdomains':>10} {'seconds':>8} {'closed':>7}")
     for model, prop in (i.split("/") for i in instances):
         net = load_onnx(data / "onnx" / f"mnist-net_{model}.onnx.gz")
         box, polys = read_vnnlib(data / "vnnlib" / f"{prop}.vnnlib.gz").cases[0]
         target = reach.LinearProperty(polys)
         for name in variants:
-            kw = VARIANTS[name]
-            t = time.perf_counter()
-            r = reach.check(net, box, target, "deeppoly", split="relu", timeout=args.timeout, max_leaves=10**7, **kw)
-            row = {"model": model, "property": prop, "variant": name, "options": kw, "verdict": r.verdict,
-                   "subdomains": int(r.stats["leaves"]), "seconds": round(time.perf_counter() - t, 2),
-                   "closed": round(float(r.stats["closed"]), 4),
-                   "unstable_root": r.stats.get("unstable_root"), "unstable_tightened": r.stats.get("unstable_tightened")}
-            rows.append(row)
-            print(f"{model + ' ' + prop:<22} {name:<10} {r.verdict:<9} {row['subdomains']:>10} {row['seconds']:>8.2f} "
-                  f"{row['closed']:>7.3f}", flush=True)
+            for domain in domains:
+                kw = VARIANTS[name]
+                t = time.perf_counter()
+                r = reach.check(net, box, target, domain, split="relu", timeout=args.timeout, max_leaves=10**7, **kw)
+                row = {"model": model, "property": prop, "variant": name, "domain": domain, "options": kw,
+                       "verdict": r.verdict, "subdomains": int(r.stats["leaves"]),
+                       "seconds": round(time.perf_counter() - t, 2), "closed": round(float(r.stats["closed"]), 4),
+                       "unstable_root": r.stats.get("unstable_root"),
+                       "unstable_tightened": r.stats.get("unstable_tightened")}
+                rows.append(row)
+                print(f"{model + ' ' + prop:<22} {name:<10} {domain:<15} {r.verdict:<9} {row['subdomains']:>10} "
+                      f"{row['seconds']:>8.2f} {row['closed']:>7.3f}", flush=True)
     load1 = os.getloadavg()
     print(f"load average (1, 5, 15 min): start {tuple(round(x, 2) for x in load0)}, end "
           f"{tuple(round(x, 2) for x in load1)}; {os.cpu_count()} CPUs; torch threads {args.threads}")

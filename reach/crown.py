@@ -11,11 +11,12 @@ for any of them (it clamps alpha to [0, 1] and filters the multipliers' signs).
 
 from __future__ import annotations
 
+import math
 import time
 
 import torch
 
-__all__ = ["CHOICE", "ascend_slopes", "back", "clamp_slopes", "output_lower"]
+__all__ = ["CHOICE", "Adam", "ascend_slopes", "back", "clamp_slopes", "output_lower"]
 
 # the dtype the optimisers choose slopes and multipliers in: their arithmetic decides nothing
 # (DeepPoly recomputes every bound used soundly in its own dtype), so float32's speed is free
@@ -29,11 +30,44 @@ def clamp_slopes(alpha: torch.Tensor) -> torch.Tensor:
     return alpha.nan_to_num(nan=0.0).clamp(0, 1)
 
 
+class Adam:
+    """Adam (Kingma and Ba 2015) as torch.optim.Adam computes it with its defaults (betas 0.9 and
+    0.999, eps 1e-8, no weight decay, no amsgrad): `zero_grad()`, `step()`. Written out because
+    the optimisers here hold a few small tensors: torch.optim.Adam's first construction in a
+    process imports torch._dynamo (1.3-2.8 s measured here: most of a `verify vnnlib` process's
+    start where the ReLU search runs), and its step spends about 1 ms in Python on them. One
+    `torch._foreach_*` call per update over all the tensors."""
+
+    def __init__(self, params, lr: float, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8):
+        self.params = [p for p in params]
+        self.lr, (self.b1, self.b2), self.eps, self.t = lr, betas, eps, 0
+        self.m = [torch.zeros_like(p, memory_format=torch.preserve_format) for p in self.params]
+        self.v = [torch.zeros_like(p, memory_format=torch.preserve_format) for p in self.params]
+
+    def zero_grad(self) -> None:
+        for p in self.params:
+            p.grad = None
+
+    @torch.no_grad()
+    def step(self) -> None:
+        if not self.params:
+            return
+        self.t += 1
+        grads = [torch.zeros_like(p) if p.grad is None else p.grad for p in self.params]
+        torch._foreach_lerp_(self.m, grads, 1 - self.b1)  # m = b1 m + (1 - b1) g
+        torch._foreach_mul_(self.v, self.b2)
+        torch._foreach_addcmul_(self.v, grads, grads, 1 - self.b2)  # v = b2 v + (1 - b2) g^2
+        denom = torch._foreach_sqrt(self.v)
+        torch._foreach_div_(denom, math.sqrt(1 - self.b2 ** self.t))
+        torch._foreach_add_(denom, self.eps)
+        torch._foreach_addcdiv_(self.params, self.m, denom, -self.lr / (1 - self.b1 ** self.t))
+
+
 def ascend_slopes(alpha: list, bound, iters: int, lr: float, deadline: float | None = None) -> None:
     """`iters` Adam steps (learning rate `lr`) raising `bound()`, summed, in the slopes `alpha`
     (tensors that require grad, or None), each step followed by `clamp_slopes`; fewer if the
     perf_counter clock passes `deadline`. Works in place on `alpha`."""
-    opt = torch.optim.Adam([a for a in alpha if a is not None], lr=lr)
+    opt = Adam([a for a in alpha if a is not None], lr=lr)
     for _ in range(iters):
         if deadline is not None and time.perf_counter() > deadline:
             break

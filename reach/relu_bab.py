@@ -58,7 +58,7 @@ import time
 import torch
 
 from .box import Box
-from .crown import CHOICE, ascend_slopes, back, output_lower
+from .crown import CHOICE, Adam, ascend_slopes, back, output_lower
 from .domains.deeppoly import DeepPoly
 from .network import Affine, Network
 from .property import LinearProperty
@@ -71,10 +71,22 @@ def hidden_widths(network: Network) -> list[int]:
     return [layer.W.shape[0] for layer in network.layers if layer.relu]
 
 
-def relu_batch_size(network: Network, budget_bytes: int = 1 << 28) -> int:
-    """Subdomains (or input leaves) per DeepPoly call: its back-substitution holds three (B, 2R, n) float64
-    buffers; R and n are taken as the widest layers, so a call stays under `budget_bytes`."""
+NATIVE_BATCH_MAX = 192  # subdomains per round with the native kernel (relu_batch_size)
+
+
+def relu_batch_size(network: Network, budget_bytes: int = 1 << 28, native: bool = False) -> int:
+    """Subdomains (or input leaves) per DeepPoly call: the torch code's back-substitution holds
+    three (B, 2R, n) float64 buffers; R and n are taken as the widest layers, so a call stays
+    under `budget_bytes`. With the native kernel (`native`: DeepPoly(native=True) in the ReLU
+    search) the hidden layers' chains run one box at a time in the kernel, and what runs in torch
+    is output-only (the optimised bound, R the output rows), so the budget allows far more
+    subdomains; they are capped at NATIVE_BATCH_MAX = 192, measured on mnist_fc 256x4 prop 0 at
+    0.05 (40 s, one thread, loaded machine): share of the tree closed 0.42 with 9 subdomains per
+    round (the torch budget), 0.61 with 32, 0.66 with 96, 0.71 with 192, 0.72 with 384."""
     w = max(max(layer.W.shape) for layer in network.layers)
+    if native:
+        rows = network.layers[-1].W.shape[0]
+        return max(1, min(NATIVE_BATCH_MAX, budget_bytes // (3 * 2 * rows * w * 8)))
     return max(1, min(1024, budget_bytes // (3 * 2 * w * w * 8)))
 
 
@@ -200,15 +212,16 @@ def _merge(given, known):
 
 
 def _optimised(dom: DeepPoly, spec: Network, input_box: Box, phases, res, prop, iters: int, lr: float = 0.1,
-               init=None):
+               init=None, deadline: float | None = None):
     """Output lower bounds (B, R) from DeepPoly with alpha-CROWN lower slopes and beta-CROWN
     multipliers of the split constraints, chosen by `iters` Adam steps on `reach.crown.output_lower` (the
     property's rows not yet proved weigh in), then applied in one sound DeepPoly call
     (`output_only`, the hidden layers' bounds of `res` given). Sound whatever the optimiser
     finds: DeepPoly keeps only multipliers of allowed sign and clamps alpha to [0, 1].
     `init`: (alpha (B, H), beta (B, R, H)) to start from (the parent's, warm start), or None for
-    DeepPoly's adaptive slopes and zero multipliers. Returns the bounds, the bound minimisers
-    (attack candidates) and the final (alpha, beta), float32, for the children."""
+    DeepPoly's adaptive slopes and zero multipliers. Fewer steps once the perf_counter clock
+    passes `deadline`. Returns the bounds, the bound minimisers (attack candidates) and the final
+    (alpha, beta), float32, for the children."""
     B = phases.shape[0]
     params = spec.params(CHOICE)
     bounds = [(l.detach().to(CHOICE), u.detach().to(CHOICE)) for l, u in res.layer_bounds]
@@ -235,9 +248,11 @@ def _optimised(dom: DeepPoly, spec: Network, input_box: Box, phases, res, prop, 
             a = b = None
         alpha.append(a)
         beta.append(b)
-    opt = torch.optim.Adam(opt_vars, lr=lr)
+    opt = Adam(opt_vars, lr=lr)
     d = prop.d.to(CHOICE)
     for _ in range(iters):
+        if deadline is not None and time.perf_counter() > deadline:
+            break
         with torch.enable_grad():
             lower = output_lower(params, x_lo, x_hi, bounds, alpha, beta, signs)
             short = (lower - d).clamp(max=0)
@@ -331,7 +346,7 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
         cap = default_max_frontier(network, rows=R if warm_start else 0, inherit=inherit_bounds)
     else:
         cap = max_frontier
-    B_max = relu_batch_size(spec) if batch_size is None else batch_size
+    B_max = relu_batch_size(spec, native=dom.native) if batch_size is None else batch_size
     frontier = torch.zeros(1, H, dtype=torch.int8)  # (N, H): the root, no split
     stats = {"rounds": 0, "domain_calls": 0, "domain_boxes": 0, "attack_points": 0, "splits": 0,
              "proved": 0, "infeasible": 0, "max_open": 1, "closed": 0.0}
@@ -362,7 +377,8 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
             todo = ~proved
             sub = _subresult(res, todo)
             low, candidates, final = _optimised(dom, spec, input_box, phases[todo], sub, prop, optimise,
-                                                init=None if init is None else (init[0][todo], init[1][todo]))
+                                                init=None if init is None else (init[0][todo], init[1][todo]),
+                                                deadline=None if timeout is None else t0 + timeout)
             if warm_start:
                 ends = (torch.zeros(phases.shape[0], H), torch.zeros(phases.shape[0], R, H))
                 ends[0][todo], ends[1][todo] = final

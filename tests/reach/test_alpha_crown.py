@@ -180,3 +180,22 @@ def test_the_case_ci_found_a_crossing_in_unsound_mode():
     out = bounds(net, box, "alpha-crown", sound=False, iters=1)
     y = net(box.sample(1000, torch.Generator().manual_seed(0)))
     assert (y >= out.lower - 1e-9).all() and (y <= out.upper + 1e-9).all()
+
+
+def test_the_written_out_adam_steps_as_torch_optim_adam():
+    """reach.crown.Adam (no torch._dynamo import, one foreach call per update) takes the steps
+    torch.optim.Adam takes, bit for bit, on a few small tensors, one of them without a gradient."""
+    from reach.crown import Adam
+
+    torch.manual_seed(0)
+    ps = [torch.randn(5, 7, requires_grad=True), torch.randn(3, requires_grad=True), torch.randn(2, requires_grad=True)]
+    qs = [p.detach().clone().requires_grad_(True) for p in ps]
+    start = ps[0].detach().clone()
+    ours, theirs = Adam(ps, lr=0.1), torch.optim.Adam(qs, lr=0.1)
+    for _ in range(30):
+        for opt, xs in ((ours, ps), (theirs, qs)):
+            opt.zero_grad()
+            (xs[0].sin().sum() * xs[1].cos().sum()).backward()  # xs[2] gets no gradient
+            opt.step()
+    assert all(torch.equal(p, q) for p, q in zip(ps, qs))
+    assert bool(((ps[0] - start).abs() > 0).all())  # every coordinate moved

@@ -57,10 +57,11 @@ def _pre_activations(net, x):
     return torch.cat(zs, dim=-1), x
 
 
-def _outside_the_subdomain(case, seed, dtype, given_fn=split_given):
+def _outside_the_subdomain(case, seed, dtype, given_fn=split_given, native=False):
     """None if the subdomain bounds of one random subdomain (DeepPoly with the split constraints
-    `given_fn` makes, then with wild slopes and multipliers) contain every sampled point that
-    satisfies its splits, in float32 and float64 evaluation; else what went wrong."""
+    `given_fn` makes, then with wild slopes and multipliers; `native`: DeepPoly(native=True),
+    whose first call runs in the C++ kernel) contain every sampled point that satisfies its
+    splits, in float32 and float64 evaluation; else what went wrong."""
     net, box = case
     H = sum(hidden_widths(net))
     if H == 0:
@@ -74,7 +75,7 @@ def _outside_the_subdomain(case, seed, dtype, given_fn=split_given):
     flip = torch.rand(H, generator=gen) < 0.1
     phases = torch.where(fixed, torch.where(flip, -phase, phase), 0).to(torch.int8).unsqueeze(0)
     one = Box(box.lower.unsqueeze(0), box.upper.unsqueeze(0))
-    res = DeepPoly(dtype=dtype).run(net, one, given=given_fn(net, phases, dtype))
+    res = DeepPoly(dtype=dtype, native=native).run(net, one, given=given_fn(net, phases, dtype))
     lower, upper = res.output.lower[0].double(), res.output.upper[0].double()
     if not bool(res.extra["infeasible"][0]):
         # any lower slopes and multipliers (the optimiser's choice) are sound: draw wild ones, of
@@ -85,9 +86,11 @@ def _outside_the_subdomain(case, seed, dtype, given_fn=split_given):
         lagrange = [torch.randn(1, net.output_dim, l.W.shape[0], generator=gen, dtype=torch.float64) * scale
                     if l.relu else None for l in net.layers]
         given_b = [(lo_, hi_) for lo_, hi_ in res.layer_bounds[:-1]] + [None]
-        opt = DeepPoly(dtype=dtype).run(net, one, given=given_b, alpha=alpha, lagrange=lagrange, output_only=True)
-        lower = torch.maximum(lower, opt.output.lower[0].double())  # both must hold
-        upper = torch.minimum(upper, opt.output.upper[0].double())
+        opt = DeepPoly(dtype=dtype, native=native).run(net, one, given=given_b, alpha=alpha, lagrange=lagrange,
+                                                       output_only=True)
+        sloped = DeepPoly(dtype=dtype, native=native).run(net, one, given=given_b, alpha=alpha, output_only=True)
+        lower = torch.maximum(lower, torch.maximum(opt.output.lower[0], sloped.output.lower[0]).double())  # all must hold
+        upper = torch.minimum(upper, torch.minimum(opt.output.upper[0], sloped.output.upper[0]).double())
     for ev in (torch.float64, torch.float32):
         z, y = _pre_activations(net, x.to(ev))
         z, y = z.double(), y.double()
@@ -106,38 +109,39 @@ def _outside_the_subdomain(case, seed, dtype, given_fn=split_given):
 
 @settings(max_examples=examples(60))
 @given(network_and_box(min_depth=2, max_depth=4, max_width=12, max_input_dim=6), st.integers(0, 2**31 - 1),
-       st.sampled_from([torch.float64, torch.float32]))
-def test_subdomain_bounds_contain_every_point_that_satisfies_the_splits(case, seed, dtype):
-    problem = _outside_the_subdomain(case, seed, dtype)
+       st.sampled_from([torch.float64, torch.float32]), st.booleans())
+def test_subdomain_bounds_contain_every_point_that_satisfies_the_splits(case, seed, dtype, native):
+    problem = _outside_the_subdomain(case, seed, dtype, native=native)
     assert problem is None, problem
 
 
-def test_a_planted_wrong_split_is_caught():
+@pytest.mark.parametrize("native", [False, True], ids=["torch", "native"])
+def test_a_planted_wrong_split_is_caught(native):
     """Split constraints with their signs swapped (an active neuron clamped as inactive and the
     reverse) give bounds that miss points of the subdomain, or call it infeasible while points
-    satisfy it: the check above sees that bug."""
+    satisfy it: the check above sees that bug, in the torch code and in the kernel."""
     swapped = lambda net, phases, dtype: split_given(net, -phases, dtype)  # noqa: E731
     caught = 0
     for seed in range(20):
         net = random_network([3, 8, 8, 1], seed=seed)
         c = torch.randn(3, dtype=torch.float64, generator=torch.Generator().manual_seed(seed))
         case = (net, Box(c - 0.8, c + 0.8))
-        assert _outside_the_subdomain(case, seed, torch.float64) is None
-        caught += _outside_the_subdomain(case, seed, torch.float64, swapped) is not None
+        assert _outside_the_subdomain(case, seed, torch.float64, native=native) is None
+        caught += _outside_the_subdomain(case, seed, torch.float64, swapped, native=native) is not None
     assert caught >= 5, caught  # 11 of 20 (deterministic): the others' swapped bounds still cover the points drawn
 
 
 @settings(max_examples=examples(40))
 @given(network_and_box(min_depth=3, max_depth=5, max_width=16, max_input_dim=6), st.integers(0, 2**31 - 1),
-       st.sampled_from([torch.float64, torch.float32]))
-def test_tightened_hidden_bounds_contain_every_pre_activation(case, seed, dtype):
+       st.sampled_from([torch.float64, torch.float32]), st.booleans())
+def test_tightened_hidden_bounds_contain_every_pre_activation(case, seed, dtype, native):
     """tighten_hidden's bounds lie within DeepPoly's and still contain the pre-activations of
     sampled points, the box's vertices and gradient-searched extremes (reach.testing.check_sound
     on the network cut after each ReLU layer), as the network evaluates them in float32 and
-    float64."""
+    float64; with the torch code and with the kernel (`native`: its slopes and output-only calls)."""
     net, box = case
     one = Box(box.lower.unsqueeze(0), box.upper.unsqueeze(0))
-    dom = DeepPoly(dtype=dtype)
+    dom = DeepPoly(dtype=dtype, native=native)
     res = dom.run(net, one)
     known = tighten_hidden(dom, net, one, res.layer_bounds, iters=10)
     relu = [k for k, layer in enumerate(net.layers) if layer.relu]
