@@ -51,3 +51,30 @@ def test_a_run_saved_without_start_boxes_is_refused_by_name(tmp_path):
     r = subprocess.run([sys.executable, "benchmarks/star_condition3.py", str(tmp_path), "--out", str(tmp_path)],
                        cwd=REPO, capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "no start boxes" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_decisions_replay_the_last_evaluation_of_a_real_run(tmp_path):
+    """`--decisions` replays a finished run's last evaluation from its checkpoint (the same goal
+    sequences as goal_sequences.json) and gives one row per moving decision; a proved cell exists
+    only where F_k maps the decision's state into the target, and is at most the whole box."""
+    from star.config import Config
+    from star.train import Trainer
+
+    small = {"controller.hidden": (32, 32), "tutor.hidden": (32, 32), "controller.batch_size": 64,
+             "tutor.batch_size": 32, "run.eval_every": 500, "run.eval_episodes": 2, "run.start_steps": 300,
+             "run.checkpoint_every": 500, "run.steps": 1000, "run.goal_sequence_episodes": 2}
+    run = tmp_path / "PointMaze-v0-star-s0"
+    Trainer(Config.for_env("PointMaze-v0", "star").override(small), run, progress=False, tensorboard=False).learn()
+    r = subprocess.run([sys.executable, "benchmarks/star_condition3.py", "--decisions", str(run), "--tag", "_d",
+                        "--out", str(tmp_path)], cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    out = json.loads((tmp_path / "condition3_decisions_d.json").read_text())["runs"][0]
+    assert "error" not in out, out
+    saved = json.loads((run / "goal_sequences.json").read_text())["episodes"]
+    moving = sum(s != g for e in saved for s, g in zip(e["starts"], e["goals"]))
+    assert out["decisions"] == sum(len(e["goals"]) for e in saved) and len(out["moving"]) == moving
+    for row in out["moving"]:
+        assert row["pair"][0] != row["pair"][1]
+        assert 0.0 <= row["proved_cell_share"] <= 1.0
+        assert row["model_maps_psi_into_G_j"] or row["proved_cell_share"] == 0.0
+        assert not row["whole_box_proved"] or row["proved_cell_share"] == 1.0
