@@ -140,8 +140,8 @@ def _decisions_main(a) -> int:
     for run in map(Path, a.runs):
         try:
             r = replay_decisions(run)
-        except Exception as e:  # a run that cannot be read or replayed is reported, not a traceback
-            print(f"star_condition3: {run}: cannot replay ({type(e).__name__}: {str(e)[:200]})", file=sys.stderr)
+        except (ValueError, OSError) as e:  # RunDirError, ConfigError, RunFormatError: the folder, not a bug
+            print(f"star_condition3: {run}: cannot replay its last evaluation ({e})", file=sys.stderr)
             return 2
         out.append(r)
         if "error" in r:

@@ -40,6 +40,9 @@ def test_a_folder_that_is_no_run_is_a_one_line_error(tmp_path):
     r = subprocess.run([sys.executable, "benchmarks/star_condition3.py", str(tmp_path), "--out", str(tmp_path)],
                        cwd=REPO, capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "not a finished STAR run" in r.stderr and "Traceback" not in r.stderr
+    r = subprocess.run([sys.executable, "benchmarks/star_condition3.py", "--decisions", str(tmp_path), "--out",
+                        str(tmp_path)], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "cannot replay" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_a_run_saved_without_start_boxes_is_refused_by_name(tmp_path):
