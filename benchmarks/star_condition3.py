@@ -112,7 +112,7 @@ def replay_decisions(run: Path) -> dict:
     saved = load_run(run, need_model=False).episodes
     if [(list(e.starts), list(e.goals)) for e in saved] != [(q["starts"], q["goals"]) for q in seqs[:len(saved)]]:
         return {"run": str(run), "error": "the checkpoint does not replay the last evaluation's goal sequences"}
-    rows = []
+    rows, nets = [], {}  # F_k(., G_j) per target, made once
     for n, d in enumerate(decisions):
         if d["start"] == d["target"]:
             continue
@@ -121,15 +121,16 @@ def replay_decisions(run: Path) -> dict:
         lo_j, hi_j = part.lowers[d["target"]], part.uppers[d["target"]]
         Gi = reach.Box(torch.as_tensor(part.lowers[d["start"]]), torch.as_tensor(part.uppers[d["start"]]))
         Gj = reach.Box(torch.as_tensor(lo_j), torch.as_tensor(hi_j))
-        net = agent.fm.network_for_target(lo_j, hi_j)
+        net = nets.get(d["target"]) or nets.setdefault(d["target"], agent.fm.network_for_target(lo_j, hi_j))
         psi = torch.as_tensor(d["psi"])
         model_in = bool(Gj.contains(net(psi.unsqueeze(0)))[0])
+        # proved_cell tries the whole of G_i first; where F_k maps psi outside G_j no part holding psi is provable
+        share = proved_cell(net, Gi, Gj, psi) if model_in else 0.0
         rows.append({"episode": d["episode"], "pair": [d["start"], d["target"]], "psi": d["psi"].tolist(),
                      "model_maps_psi_into_G_j": model_in,
                      "real_state_k_steps_later_in_G_j": bool(part.lookup(end[None])[0] == d["target"]),
                      "window_complete": nxt is not None,
-                     "proved_cell_share": proved_cell(net, Gi, Gj, psi) if model_in else 0.0,
-                     "whole_box_proved": bool(Gj.contains(reach.bounds(net, Gi, domain="deeppoly")))})
+                     "proved_cell_share": share, "whole_box_proved": share == 1.0})
     return {"run": str(run), "decisions": len(decisions), "moving": rows}
 
 
