@@ -36,6 +36,12 @@ real value, so the greedy Commander picks the least tried target, not the best (
 with `in_goal_box="stay"`, next to the goal's box: every untried target at 0 beats the goal's box
 at -0.01 after 4 updates, and the evaluation cycles back over the bridge). "skip_eval" does so in
 evaluation only, leaving training's greedy choices their optimism (which explores).
+With `reach_check="forward"` (ours), only targets G_j for which the forward model predicts that
+the decision's own state reaches G_j in k steps (F_k(psi, G_j) in G_j), where there are any and
+once F_k is trained: Definition 3's condition 3 asks this of every state of G_i, and the
+per-decision replay of finished runs (benchmarks/star_condition3.py --decisions) found F_k sending
+most decisions' own states outside their targets, which no refinement of G_i can repair. The
+agent computes the mask (`forward`, (n,) bool); the bootstrap ignores it.
 Greedy ties (siblings of a split share their column) go to the box nearest the task goal.
 
 With `replay=M` (ours), each decision is followed by M Q-learning updates on past decisions drawn
@@ -57,7 +63,7 @@ from .config import CommanderConfig
 __all__ = ["Commander", "PastDecisions", "REACH", "NO_REACH", "UNKNOWN"]
 
 # The training value of a decision rule set to "X_eval" (Commander.rule): its field's default.
-_DEFAULTS = {name: getattr(CommanderConfig(), name) for name in ("in_goal_box", "revisit", "untried")}
+_DEFAULTS = {name: getattr(CommanderConfig(), name) for name in ("in_goal_box", "revisit", "untried", "reach_check")}
 
 CODE_FILL = -1000.0  # the reference code's value for new Q entries
 REACH, NO_REACH, UNKNOWN = 1, -1, 0
@@ -97,10 +103,13 @@ class Commander:
             return value[: -len("_eval")] if evaluating else _DEFAULTS[name]
         return value
 
-    def candidates(self, start: int, goal_box: int, restrict: bool = True, left=(), evaluating: bool = False) -> np.ndarray:
+    def candidates(self, start: int, goal_box: int, restrict: bool = True, left=(), evaluating: bool = False,
+                   forward=None) -> np.ndarray:
         """The targets allowed from `start` (see the module docstring); never empty. `left`: the
         boxes this episode has left, in the order it left them (read with `revisit` "avoid": all,
-        "back": the last); `evaluating`: the choice is an evaluation's (see `rule`)."""
+        "back": the last); `evaluating`: the choice is an evaluation's (see `rule`); `forward`:
+        (n,) bool, the targets F_k predicts this decision's state reaches (read with
+        `reach_check` "forward"; None: not known)."""
         if self.rule("in_goal_box", evaluating) == "stay" and start == goal_box:
             return np.array([goal_box])
         ok = np.ones(self.n, bool)
@@ -118,6 +127,10 @@ class Commander:
             fresh[[b for b in gone if b not in (start, goal_box)]] = False
             if fresh.any():
                 ok = fresh
+        if forward is not None and self.rule("reach_check", evaluating) == "forward":
+            reached = ok & np.asarray(forward, bool)
+            if reached.any():
+                ok = reached
         row = self.known[start]
         if restrict:
             reach = ok & (row == REACH)
@@ -130,12 +143,12 @@ class Commander:
                 return np.flatnonzero(some)
         return np.flatnonzero(ok)
 
-    def greedy(self, start: int, goal_box: int, tiebreak=None, left=(), evaluating: bool = False) -> int:
+    def greedy(self, start: int, goal_box: int, tiebreak=None, left=(), evaluating: bool = False, forward=None) -> int:
         """argmax of Q over the candidates; ties go to the smallest `tiebreak` (n,) value (the
         distance of each box to the task goal), then to the lowest index. With `untried="skip"`
         (or "skip_eval" and `evaluating`), over the candidates whose entry Q-learning has updated,
         where there are any."""
-        cand = self.candidates(start, goal_box, self.cfg.restrict_greedy, left, evaluating)
+        cand = self.candidates(start, goal_box, self.cfg.restrict_greedy, left, evaluating, forward)
         if self.rule("untried", evaluating) == "skip":
             tried = cand[self.updates[start, self._g(goal_box), cand] > 0]
             cand = tried if len(tried) else cand
@@ -145,10 +158,11 @@ class Commander:
             best = best[np.asarray(tiebreak)[best] <= np.asarray(tiebreak)[best].min()]
         return int(best[0])
 
-    def select(self, start: int, goal_box: int, explore: bool = True, tiebreak=None, left=()) -> int:
+    def select(self, start: int, goal_box: int, explore: bool = True, tiebreak=None, left=(), forward=None) -> int:
         if explore and self.rng.random() < self.epsilon:
-            return int(self.rng.choice(self.candidates(start, goal_box, self.cfg.restrict_exploration, left)))
-        return self.greedy(start, goal_box, tiebreak, left, evaluating=not explore)
+            return int(self.rng.choice(self.candidates(start, goal_box, self.cfg.restrict_exploration, left,
+                                                       forward=forward)))
+        return self.greedy(start, goal_box, tiebreak, left, evaluating=not explore, forward=forward)
 
     # ----------------------------------------------------------------------------- learning
     def update(self, start: int, goal_box: int, target: int, reward: float, next_start: int, done: bool) -> float:

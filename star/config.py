@@ -104,6 +104,10 @@ class CommanderConfig:
     untried: str = "value"            # greedy choice: "value": an entry never updated counts with its initial 0
                                       # (paper) | "skip": only updated entries, where any | "skip_eval": so
                                       # in evaluation only (ours)
+    reach_check: str = "none"         # "forward": only targets F_k predicts the decision's own psi reaches in k
+                                      # steps (F_k(psi, G_j) in G_j: Definition 3's condition 3 at that state),
+                                      # where any is, once F_k is trained (ours) | "forward_eval": so in
+                                      # evaluation only | "none": no such check (paper)
     goal_box_target: str = "goal"     # the goal's box as target: "goal": the Tutor (GARA's Controller) is
                                       # sent to g* +- 1 inside it (code) | "centre": its centre (paper Sec. 3.1)
     buffer_size: int = 100_000        # the Commander's transitions, which train F_k
@@ -357,7 +361,8 @@ RULES: dict[type, dict[str, Rule]] = {
         "step_size": OneOf(("constant", "visits")), "unoccupied_targets": OneOf(("allow", "skip")),
         "revisit": OneOf(("allow", "avoid", "back", "avoid_eval", "back_eval")),
         "in_goal_box": OneOf(("choose", "stay", "stay_eval")),
-        "untried": OneOf(("value", "skip", "skip_eval")), "replay": COUNT0, "replay_size": COUNT,
+        "untried": OneOf(("value", "skip", "skip_eval")),
+        "reach_check": OneOf(("none", "forward", "forward_eval")), "replay": COUNT0, "replay_size": COUNT,
         "restrict_exploration": FLAG, "restrict_greedy": FLAG, "avoid_no_reach": FLAG,
         "self_target": OneOf(("goal_box", "always")), "goal_box_target": OneOf(("goal", "centre")),
         "buffer_size": COUNT,
@@ -455,7 +460,8 @@ def read_value(key: str, value: Any) -> Any:
 
 # What an evaluation variant (`run.eval_variants`) may set: the Commander's decision rules, which
 # change which target its greedy choice picks from what it has learned, and nothing it learns.
-EVAL_VARIANT_KEYS = ("commander.in_goal_box", "commander.revisit", "commander.untried", "commander.restrict_greedy",
+EVAL_VARIANT_KEYS = ("commander.in_goal_box", "commander.revisit", "commander.untried", "commander.reach_check",
+                     "commander.restrict_greedy",
                      "commander.self_target", "commander.goal_box_target", "commander.unoccupied_targets",
                      "commander.avoid_no_reach")
 _VARIANT_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
@@ -686,6 +692,7 @@ SOURCES: dict[str, str] = {
     "commander.revisit": "paper (any box; \"avoid\" and \"back\" are ours)",
     "commander.in_goal_box": "paper (any target; \"stay\" is ours)",
     "commander.untried": "paper (Q-learning's argmax; \"skip\" and \"skip_eval\" are ours)",
+    "commander.reach_check": "paper (no check; \"forward\" and \"forward_eval\" are ours)",
     "commander.gamma": "reference code", "commander.epsilon_start": "paper App. C.1",
     "commander.epsilon_min": "paper App. C.1", "commander.epsilon_decay": "reference code",
     "commander.epsilon_schedule": "reference code (paper: linear)",

@@ -125,7 +125,7 @@ class HierarchicalAgent:
         p = self.partition
         start, gbox = p.lookup(psi), self._goal_box()
         target = self.commander.select(start, gbox, explore, tiebreak=p.distance_to(self.task_goal),
-                                       left=self._left(start))
+                                       left=self._left(start), forward=self._forward_reach(psi, gbox, explore))
         lo, hi = self._target_box(target, gbox)
         self.cmd = {"start": start, "gbox": gbox, "target": target, "lo": lo, "hi": hi, "psi": psi.copy(),
                     "best": -np.inf, "n": 0}
@@ -135,6 +135,19 @@ class HierarchicalAgent:
         if not self.use_tutor:
             self.subgoal = (lo + hi) / 2
         self.timers["commander"] += time.perf_counter() - t0
+
+    def _forward_reach(self, psi, gbox: int, explore: bool):
+        """(n,) bool: the boxes G_j that F_k predicts `psi` reaches in k steps when sent to G_j
+        (as `_target_box` sends the levels below: the goal's box as g* +- 1 inside it), read where
+        the partition puts the prediction; None where `commander.reach_check` is off for this
+        choice or F_k is not trained yet (nothing to predict with)."""
+        if self.commander.rule("reach_check", evaluating=not explore) != "forward" or not self.fm.trained:
+            return None
+        n = len(self.partition)
+        lo, hi = self.partition.lowers.copy(), self.partition.uppers.copy()
+        lo[gbox], hi[gbox] = self._target_box(gbox, gbox)
+        pred = self.fm.predict(np.tile(psi, (n, 1)), lo, hi)
+        return self.partition.lookup(pred) == np.arange(n)
 
     def _left(self, start: int) -> list[int]:
         """The boxes this episode's decisions began in, other than `start`, in the order the

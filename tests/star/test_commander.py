@@ -308,3 +308,60 @@ def test_replay_updates_the_table_from_past_decisions(tmp_path):
     resumed = Trainer.resume(tmp_path / "cut", progress=False, steps=900)
     resumed.learn()
     assert np.array_equal(full.agent.commander.q, resumed.agent.commander.q)
+
+
+def test_reach_check_forward_keeps_the_targets_the_forward_model_predicts_reached():
+    # From box 1 the best value is box 0; F_k predicts this decision's state reaches boxes 2 and 3
+    # only. "forward" chooses among those (greedy and random), "forward_eval" in evaluation only,
+    # "none" (the paper) ignores the prediction; a mask that leaves nothing is not applied; the
+    # bootstrap reads every target whatever the rule.
+    fwd = np.array([False, False, True, True])
+    for mode, train_want, eval_want in (("none", 0, 0), ("forward", 2, 2), ("forward_eval", 0, 2)):
+        c = Commander(4, CommanderConfig(goal_conditioned=False, reach_check=mode, epsilon_start=0.0))
+        c.q[1, 0] = [-1.0, -9.0, -2.0, -5.0]
+        assert c.select(1, 3, explore=True, forward=fwd) == train_want
+        assert c.select(1, 3, explore=False, forward=fwd) == eval_want
+        assert c.select(1, 3, explore=False) == 0                     # no prediction: no check
+        assert c.select(1, 3, explore=False, forward=np.array([False, True, False, False])) == 0  # only itself
+    c = Commander(4, CommanderConfig(goal_conditioned=False, reach_check="forward", epsilon_start=1.0))
+    assert set(c.select(1, 3, forward=fwd) for _ in range(60)) == {2, 3}
+    c.q[1, 0] = [-1.0, -9.0, -2.0, -5.0]
+    c.q[0, 0] = -5.0
+    c.update(0, 3, 2, reward=0.0, next_start=1, done=False)
+    assert c.q[0, 0, 2] == pytest.approx(0.01 * (0.99 * -1.0 + 5.0) - 5.0)
+
+
+def test_the_agent_checks_targets_with_its_forward_model():
+    import gymnasium as gym
+    import torch
+
+    import envs  # noqa: F401
+    from star.algos import make_agent
+    from star.config import Config
+
+    for mode in ("none", "forward"):
+        cfg = Config.for_env("PointMaze-v0", "star").override({"commander.reach_check": mode})
+        env = gym.make("PointMaze-v0", goal_mode="eval")
+        agent = make_agent("star", cfg, env)
+        obs, info = env.reset(seed=0)
+        agent.reset(obs, info)
+        p = agent.partition
+        start, gbox = p.lookup(obs[agent.psi_idx]), agent._goal_box()
+        others = [b for b in range(len(p)) if b not in (start, gbox)]
+        favoured, predicted = others[0], others[-1]
+        agent.commander.q[start, :, favoured] = 10.0       # the greedy choice's, unchecked
+        # F_k made to predict the centre of `predicted` whatever it is given: its last layer's
+        # weights 0 and its bias that centre in F_k's normalised output coordinates
+        centre = torch.as_tensor((p.lowers[predicted] + p.uppers[predicted]) / 2, dtype=torch.float32)
+        last = [m for m in agent.fm.net if isinstance(m, torch.nn.Linear)][-1]
+        with torch.no_grad():
+            last.weight.zero_()
+            last.bias.copy_((centre - agent.fm.mean) / agent.fm.scale)
+        agent.fm.trained = True
+        reached = agent._forward_reach(obs[agent.psi_idx], gbox, explore=False)
+        if mode == "none":
+            assert reached is None
+        else:
+            assert list(np.flatnonzero(reached)) == [predicted]
+        agent.act(obs, explore=False)
+        assert agent.cmd["target"] == (favoured if mode == "none" else predicted)
