@@ -10,7 +10,9 @@ env x algo: the per-seed lates and their mean +- std. STAR's targets are checked
 0.8 / 0.7 on PointMaze / PointFall / PointMazeCam, no seed below 0.6, no late collapse, ahead of
 every baseline on at least two tasks). With --audit, `verify history` runs on every STAR and
 GARA run and the final evaluation's condition-3 checks are counted (Definition 3: the fraction
-of the Commander's (start, target) transitions on its evaluation trajectories that hold).
+of the Commander's (start, target) transitions on its evaluation trajectories that hold); runs
+made with run.eval_variants also get `verify audit --variant NAME` on their final evaluation, and
+a table of condition 3 per env x evaluation (summed over seeds).
 
 With --stored FILE:ALGOS, the runs of those algorithms are read from an earlier comparison's
 JSON (its per-run summaries, which keep every evaluation's success) instead of run folders: for
@@ -52,6 +54,51 @@ def audit(run: str, domain: str) -> dict | None:
     return snaps[-1] if snaps else None
 
 
+def audit_variant(run: str, name: str, domain: str) -> dict | None:
+    """Condition 3's counts on the final evaluation of variant `name` (`verify audit --variant`),
+    kept in RUN/audit_final_NAME.json."""
+    js = Path(run) / f"audit_final_{name}.json"
+    if js.exists() and js.stat().st_mtime >= (Path(run) / "log.csv").stat().st_mtime:
+        return json.loads(js.read_text())
+    p = subprocess.run([sys.executable, "-m", "verify", "audit", run, "--variant", name, "--domain", domain, "--json"],
+                       cwd=ROOT, capture_output=True, text=True)
+    try:
+        out = json.loads(p.stdout)
+    except ValueError:
+        print(f"verify audit {run} --variant {name}: {p.stderr.strip()[-300:]}", file=sys.stderr)
+        return None
+    c3 = [c["verdict"] for c in out["checks"] if c["condition"] == 3]
+    res = {"condition_3": {v: c3.count(v) for v in ("holds", "violated", "unknown")},
+           "fraction_held": c3.count("holds") / len(c3) if c3 else None}
+    js.write_text(json.dumps(res))
+    return res
+
+
+def condition3_table(runs: list[dict]) -> tuple[str, list[dict]]:
+    """Condition 3 on the final evaluations, per env x algo x evaluation ("own", then each
+    variant), summed over the audited seeds."""
+    acc = defaultdict(lambda: {"holds": 0, "violated": 0, "unknown": 0, "seeds": 0})
+    for r in runs:
+        per = {"own": (r.get("audit_final") or {}).get("condition_3")}
+        per |= {k: (v or {}).get("condition_3") for k, v in (r.get("audit_final_variants") or {}).items()}
+        for ev, c3 in per.items():
+            if c3:
+                a = acc[(r["env"], r["algo"], ev)]
+                a["seeds"] += 1
+                for k in ("holds", "violated", "unknown"):
+                    a[k] += c3.get(k, 0)
+    lines = ["| env | algo | evaluation | seeds | cond. 3 held / violated / unknown | fraction held |",
+             "|---|---|---|---|---|---|"]
+    rows = []
+    for (env, algo, ev), a in sorted(acc.items(), key=lambda kv: (kv[0][0], kv[0][1], kv[0][2] != "own", kv[0][2])):
+        n = a["holds"] + a["violated"] + a["unknown"]
+        frac = a["holds"] / n if n else None
+        rows.append({"env": env, "algo": algo, "evaluation": ev, **a, "fraction_held": frac})
+        lines.append(f"| {env} | {algo.upper()} | {ev} | {a['seeds']} | {a['holds']} / {a['violated']} / "
+                     f"{a['unknown']} | {'-' if frac is None else f'{frac:.2f}'} |")
+    return "\n".join(lines), rows
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("roots", nargs="+")
@@ -87,6 +134,8 @@ def main(argv=None) -> int:
         for r in runs:
             if r["algo"] in ("star", "gara"):
                 r["audit_final"] = audit(r["run"], a.domain)
+                if r.get("variants") and "stored_from" not in r:
+                    r["audit_final_variants"] = {v: audit_variant(r["run"], v, a.domain) for v in r["variants"]}
 
     envs = sorted({e for e, _ in groups}, key=lambda e: list(TARGETS).index(e) if e in TARGETS else 99)
     table = {(g["env"], g["algo"]): (g["mean"], g["std"], g["late"]) for g in group(runs)}
@@ -130,10 +179,15 @@ def main(argv=None) -> int:
     if variants:
         print("\nEvaluation variants (the same runs, each evaluation repeated under other Commander decision rules):\n")
         print(group_table(variants))
+    cond3 = []
+    if a.audit:
+        text, cond3 = condition3_table(runs)
+        print("\nCondition 3 on the final evaluations (Definition 3; summed over seeds):\n")
+        print(text)
     out = ROOT / "benchmarks" / "results" / f"star_comparison{a.tag}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"roots": a.roots, "runs": runs, "star": verdicts,
-                               "star_ahead_on": ahead, "variants": variants}, indent=1))
+                               "star_ahead_on": ahead, "variants": variants, "condition_3": cond3}, indent=1))
     print(f"\nwrote {out}")
     if not a.no_plot:  # one figure, one column per env (the paper's Figure 2 layout), plus Figure 3 views
         subprocess.run([sys.executable, "-m", "star", "plot", *[r["run"] for r in runs if "stored_from" not in r], "--out",

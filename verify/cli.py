@@ -310,11 +310,12 @@ _OVERALL = {EXIT_HOLDS: "reachability-aware", EXIT_VIOLATED: "NOT reachability-a
 def cmd_audit(args) -> int:
     from .run import load_run
 
-    run = load_run(args.run)
+    run = load_run(args.run, variant=args.variant)
     a = audit_run(run, args)
     counts, code = a.counts(), a.exit_code
     if args.json:
-        print(json.dumps({"run": str(run.path), "domain": args.domain, "condition_3_reading": a.reading,
+        print(json.dumps({"run": str(run.path), "variant": args.variant, "domain": args.domain,
+                          "condition_3_reading": a.reading,
                           "checks": a.checks, "summary": counts, "exit_code": code}, indent=2))
     else:
         rows = [[f"({c['condition']})", c["check"], c["verdict"], c["detail"]] for c in a.checks]
@@ -402,7 +403,7 @@ def cmd_history(args) -> int:
         raise InputError(f"{js}: --json and --out name the same file")
     rows = []
     for step, path in snaps.items():  # in step order
-        run = load_run(path)
+        run = load_run(path, variant=args.variant)
         rows.append(_history_row(step, run, audit_run(run, args)))
     table = [["step", "boxes", "held", "violated", "unknown", "fraction held", "success"]]
     for r in rows:
@@ -414,7 +415,8 @@ def cmd_history(args) -> int:
     code = rows[-1]["exit_code"]  # the abstraction as training left it
     readings = sorted({r["condition_3_reading"] for r in rows if r["condition_3_reading"]})
     try:
-        atomic_write_text(js, json.dumps({"run": str(run_dir), "domain": args.domain, "snapshots": rows,
+        atomic_write_text(js, json.dumps({"run": str(run_dir), "variant": args.variant, "domain": args.domain,
+                                          "snapshots": rows,
                                           "exit_code": code}, indent=2))
         drawn = _draw_history(rows, out, f"{run_dir.resolve().name}: Definition 3 condition (3) over training "
                                          f"(domain {args.domain})")
@@ -636,6 +638,11 @@ def build_parser() -> argparse.ArgumentParser:
     def max_epsilon(q):
         q.add_argument("--max-epsilon", type=_epsilon, default=None, help="fail condition (4) when epsilon exceeds this")
 
+    def variant(q):
+        q.add_argument("--variant", metavar="NAME", default=None,
+                       help="audit the episodes of the evaluation variant NAME (star's run.eval_variants) "
+                            "instead of the run's own")
+
     q = sub.add_parser("pair", help="pairwise reachability (Definition 1) for G_I -> G_J")
     q.add_argument("run")
     q.add_argument("--from", dest="from_", type=int, required=True, metavar="I")
@@ -650,6 +657,7 @@ def build_parser() -> argparse.ArgumentParser:
     common(q)
     pair_opts(q)
     max_epsilon(q)
+    variant(q)
     q.add_argument("--json", action="store_true", help="machine-readable output")
     q.set_defaults(fn=cmd_audit)
 
@@ -658,6 +666,7 @@ def build_parser() -> argparse.ArgumentParser:
     common(q)
     pair_opts(q)
     max_epsilon(q)
+    variant(q)
     q.add_argument("--out", metavar="PATH.png", help="the chart (.png, .pdf or .svg; default RUN/audit_history.png)")
     q.add_argument("--json", metavar="PATH", help="the numbers as JSON (default: beside the chart, suffix .json)")
     q.add_argument("--force", action="store_true", help="overwrite --out / --json if they exist")

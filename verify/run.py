@@ -10,7 +10,9 @@
                               "final_state_psi": [...], "task_goal": [...], "success": bool}, ...]}:
                              per Commander decision the partition index it chose ("goals") and
                              the index of the box holding psi(s) then ("starts", same length;
-                             absent in older runs); "success" optional
+                             absent in older runs); "success" optional; with the training
+                             option run.eval_variants also {"variants": {NAME: [episodes as
+                             above]}}: the same evaluation under other Commander decision rules
     RUN/snapshots/step_{step:09d}/  partition.json, forward_model.pt and goal_sequences.json as
                              they were at the evaluation after `step` training steps (each one
                              a run directory of its own for `load_run`)
@@ -145,13 +147,24 @@ def load_partition(path: str | Path) -> Partition:
     return Partition(Box(lows, highs), torch.tensor(low, dtype=torch.float64), torch.tensor(high, dtype=torch.float64), names)
 
 
-def load_goal_sequences(path: str | Path, partition: Partition) -> list[Episode]:
+def load_goal_sequences(path: str | Path, partition: Partition, variant: str | None = None) -> list[Episode]:
+    """The evaluation episodes of `path`; with `variant`, those of the evaluation variant of that
+    name (star's run.eval_variants) instead of the run's own."""
     path = Path(path)
     d = _read_json(path)
     if not isinstance(d, dict) or not isinstance(d.get("episodes"), list):
         raise RunFormatError(path, "expected a JSON object with an 'episodes' list")
+    episodes = d["episodes"]
+    if variant is not None:
+        named = d.get("variants")
+        if not isinstance(named, dict) or variant not in named:
+            have = ", ".join(sorted(named)) if isinstance(named, dict) and named else "none"
+            raise RunFormatError(path, f"no evaluation variant {variant!r} (the run has: {have})")
+        episodes = named[variant]
+        if not isinstance(episodes, list):
+            raise RunFormatError(path, f"variant {variant!r}: expected a list of episodes")
     out = []
-    for e, ep in enumerate(d["episodes"]):
+    for e, ep in enumerate(episodes):
         if not isinstance(ep, dict) or not isinstance(ep.get("goals"), list):
             raise RunFormatError(path, f"episode {e} must be an object with a 'goals' list")
         goals = _indices(path, e, "goal", ep["goals"], partition)
@@ -211,7 +224,8 @@ def load_model(path: str | Path, partition: Partition | None = None) -> Network:
     return net
 
 
-def load_run(run_dir: str | Path, *, need_model: bool = True, need_goals: bool = True) -> Run:
+def load_run(run_dir: str | Path, *, need_model: bool = True, need_goals: bool = True,
+             variant: str | None = None) -> Run:
     run_dir = Path(run_dir)
     if not run_dir.exists():
         raise RunFormatError(run_dir, "no such run directory")
@@ -219,7 +233,7 @@ def load_run(run_dir: str | Path, *, need_model: bool = True, need_goals: bool =
         raise RunFormatError(run_dir, "not a directory (expected a STAR run directory)")
     partition = load_partition(run_dir / "partition.json")
     model = load_model(run_dir / "forward_model.pt", partition) if need_model else None
-    episodes = load_goal_sequences(run_dir / "goal_sequences.json", partition) if need_goals else []
+    episodes = load_goal_sequences(run_dir / "goal_sequences.json", partition, variant) if need_goals else []
     config = {}
     if (run_dir / "config.json").exists():
         config = _read_json(run_dir / "config.json")

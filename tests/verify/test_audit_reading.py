@@ -71,3 +71,21 @@ def test_malformed_starts_are_bad_input_naming_the_file(tmp_path, forward_model,
     err = capsys.readouterr().err.strip()
     assert err.startswith("verify: error: ") and len(err.splitlines()) == 1
     assert "goal_sequences.json" in err and "episode 0" in err and fragment in err
+
+
+def test_variant_audits_the_episodes_of_that_evaluation_variant(tmp_path, forward_model, capsys):
+    # The run's own evaluation holds; its variant "far" went G_0 -> G_3 (violated): --variant reads
+    # the variant's episodes, the default the run's own, and a variant the run lacks is bad input
+    # naming the variants it has.
+    far = {"goals": [3, 3], "starts": [0, 3], "final_state_psi": [3.6, 0.5], "task_goal": [3.5, 0.5]}
+    run = write_run(tmp_path / "run", forward_model, episodes=[EPISODE])
+    seqs = json.loads((run / "goal_sequences.json").read_text())
+    (run / "goal_sequences.json").write_text(json.dumps({**seqs, "variants": {"far": [far]}}))
+    code, out = _audit(capsys, run)
+    assert code == 0 and _pairs(out) == [(1, 0), (2, 3)] and out["variant"] is None
+    code, out = _audit(capsys, run, "--variant", "far")
+    assert code == 1 and _pairs(out) == [(0, 3)] and out["variant"] == "far"
+    assert [c["verdict"] for c in out["checks"] if c["condition"] == 3] == ["violated"]
+    assert main(["audit", str(run), "--variant", "near"]) == 3
+    err = capsys.readouterr().err.strip()
+    assert "no evaluation variant 'near' (the run has: far)" in err and len(err.splitlines()) == 1
