@@ -205,10 +205,13 @@ class Commander:
         """The analysis' verdict for (start, target): "reach", "no_reach" or "unknown"."""
         self.known[start, target] = _VERDICT[verdict]
 
-    def on_split(self, i: int, children: list[int], target: int, verdicts: list[str]) -> None:
+    def on_split(self, i: int, children: list[int], target: int, verdicts: list[str], box_reward=None) -> None:
         """Grow the table after box `i` became `children` ([i, N, N+1, ...], as `Partition.split`
         returns), the split having been made for the pair (i, target), target != i;
-        `verdicts[c]` is child c's verdict for reaching `target`."""
+        `verdicts[c]` is child c's verdict for reaching `target`. `box_reward` (n_new, n_new):
+        the reward a window ending in box t earns with the task goal in box g, [t, g] (the
+        paper's -distance of g* to the box, g* anywhere in G_g: minus the gap between the two
+        boxes), read with `sibling_init="bellman"`."""
         if target == i or target in children[1:]:
             raise ValueError(f"on_split: the target {target} of the split pair must be another box than {i}")
         n_old, n_new = self.n, self.n + len(children) - 1
@@ -236,6 +239,20 @@ class Commander:
             for c, v in zip(children, verdicts):
                 new = best if v == "reach" else worst
                 q[c, :, target] = np.where(np.isfinite(new), new, q[c, :, target])
+            # The children's values toward each other, which the paper leaves unset: copies of
+            # G_i's own entry toward G_i, never updated (no self target outside the goal's box),
+            # so 0, above every real value; the greedy choice then moves between siblings until
+            # each entry has been tried down (PointMaze seed 4: a start region cut into five).
+            # "bellman": one step of the Bellman equation from what G_i's row knows: the
+            # sibling's reward, then G_i's best updated value.
+            if self.cfg.sibling_init == "bellman" and box_reward is not None and self.cfg.goal_conditioned:
+                row, seen = self.q[i], self.updates[i] > 0                         # (goal boxes, n_old)
+                v_i = np.where(seen, row, -np.inf).max(1)[gsrc]                    # (goal boxes new,)
+                ch = np.asarray(children)
+                for c in ch:
+                    for c2 in ch[ch != c]:
+                        val = np.asarray(box_reward, float)[c2] + self.cfg.gamma * v_i
+                        q[c, :, c2] = np.where(np.isfinite(v_i), val, q[c, :, c2])
         self.q, self.updates = q, upd
         # What the analysis knew: G_i's rows hold for every part of it; what was known about
         # reaching G_i says little about each child, so those columns become unknown.

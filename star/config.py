@@ -110,6 +110,10 @@ class CommanderConfig:
                                       # evaluation only | "none": no such check (paper)
     goal_box_target: str = "goal"     # the goal's box as target: "goal": the Tutor (GARA's Controller) is
                                       # sent to g* +- 1 inside it (code) | "centre": its centre (paper Sec. 3.1)
+    sibling_init: str = "self"        # a split's children's values toward each other (the paper leaves them
+                                      # unset): "self": G_i's own entry toward G_i (never updated, so 0, which
+                                      # beats every real value) | "bellman": r(child') + gamma max_j Q(G_i, j)
+                                      # over G_i's updated entries (ours)
     buffer_size: int = 100_000        # the Commander's transitions, which train F_k
     replay: int = 0                   # Q-learning updates on past decisions after each decision (0: online
                                       # only, paper; ours)
@@ -362,7 +366,8 @@ RULES: dict[type, dict[str, Rule]] = {
         "revisit": OneOf(("allow", "avoid", "back", "avoid_eval", "back_eval")),
         "in_goal_box": OneOf(("choose", "stay", "stay_eval")),
         "untried": OneOf(("value", "skip", "skip_eval")),
-        "reach_check": OneOf(("none", "forward", "forward_eval")), "replay": COUNT0, "replay_size": COUNT,
+        "reach_check": OneOf(("none", "forward", "forward_eval")), "sibling_init": OneOf(("self", "bellman")),
+        "replay": COUNT0, "replay_size": COUNT,
         "restrict_exploration": FLAG, "restrict_greedy": FLAG, "avoid_no_reach": FLAG,
         "self_target": OneOf(("goal_box", "always")), "goal_box_target": OneOf(("goal", "centre")),
         "buffer_size": COUNT,
@@ -693,6 +698,7 @@ SOURCES: dict[str, str] = {
     "commander.in_goal_box": "paper (any target; \"stay\" is ours)",
     "commander.untried": "paper (Q-learning's argmax; \"skip\" and \"skip_eval\" are ours)",
     "commander.reach_check": "paper (no check; \"forward\" and \"forward_eval\" are ours)",
+    "commander.sibling_init": "ours (the paper's transfer leaves the children's entries toward each other unset)",
     "commander.gamma": "reference code", "commander.epsilon_start": "paper App. C.1",
     "commander.epsilon_min": "paper App. C.1", "commander.epsilon_decay": "reference code",
     "commander.epsilon_schedule": "reference code (paper: linear)",

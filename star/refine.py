@@ -125,11 +125,22 @@ def support(store, partition, i: int, j: int, lowers, uppers) -> int:
     return int((start_in & end_in).sum())
 
 
-def refine(fm, partition, commander, store, pairs, cfg: RefineConfig) -> list[PairResult]:
+def box_rewards(partition, goal_dim: int) -> np.ndarray:
+    """(N, N): [t, g] minus the gap between boxes t and g over the goal's coordinates (the first
+    `goal_dim`): the paper's Commander reward, -(distance of g* to the box a window ended in), for
+    a window ending in G_t with g* at the point of G_g nearest to it (0 when they touch)."""
+    lo, hi = partition.lowers[:, :goal_dim], partition.uppers[:, :goal_dim]
+    gap = np.maximum(np.maximum(lo[:, None] - hi[None], lo[None] - hi[:, None]), 0.0)
+    return -np.sqrt((gap * gap).sum(-1))
+
+
+def refine(fm, partition, commander, store, pairs, cfg: RefineConfig, goal_dim: int | None = None) -> list[PairResult]:
     """Analyse `pairs` [(i, j)] (visited and stable) and split the partition where the analysis
     says so, keeping the Commander's Q-table and the transition store in step. Self pairs and,
     unless `cfg.reanalyse`, pairs whose verdict is known are skipped, and so are pairs whose
-    boxes were already split in this round (their indices now name other sets)."""
+    boxes were already split in this round (their indices now name other sets). `goal_dim`: the
+    task goal's coordinates (the first of psi), for the children's values toward each other
+    (`commander.sibling_init`)."""
     results, touched = [], set()
     for i, j in pairs:
         if i == j or i in touched or j in touched:
@@ -152,7 +163,8 @@ def refine(fm, partition, commander, store, pairs, cfg: RefineConfig) -> list[Pa
                 r.note = f"refine.max_boxes = {cfg.max_boxes} reached"
         if r.split and not r.note:
             r.children = partition.split(i, r.lowers, r.uppers)
-            commander.on_split(i, r.children, j, r.verdicts)
+            sib = box_rewards(partition, goal_dim) if goal_dim and commander.cfg.sibling_init == "bellman" else None
+            commander.on_split(i, r.children, j, r.verdicts, box_reward=sib)
             store.on_split(partition, i)
             touched.update(r.children)
         else:

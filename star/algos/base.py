@@ -265,7 +265,8 @@ class HierarchicalAgent:
         stable = [(i, j) for (i, j, *_), ok in zip(ready, is_stable) if ok]
         t1 = time.perf_counter()
         self.timers["forward_model"] += t1 - t0
-        results = refine(self.fm, p, self.commander, self.store, stable, self.cfg.refine) if stable else []
+        results = refine(self.fm, p, self.commander, self.store, stable, self.cfg.refine,
+                         goal_dim=self.spec.goal_dim) if stable else []
         self.timers["refine"] += time.perf_counter() - t1
         n_split = sum(bool(r.children) for r in results)
         self.refinements += n_split

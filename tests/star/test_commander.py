@@ -365,3 +365,41 @@ def test_the_agent_checks_targets_with_its_forward_model():
             assert list(np.flatnonzero(reached)) == [predicted]
         agent.act(obs, explore=False)
         assert agent.cmd["target"] == (favoured if mode == "none" else predicted)
+
+
+def test_sibling_init_bellman_values_a_split_childs_siblings_by_one_bellman_step():
+    # Box 0 (goal in box 2) knows its way: toward 1 at -5 and toward 2 at -8 (updated), toward
+    # itself 0 (never updated: no self target). Split into [0, 3] for the pair (0 -> 1). With
+    # "self" (as before) each child's entry toward its sibling copies that untouched 0, so the
+    # greedy choice from child 3 goes to its sibling 0; with "bellman" it is the sibling's reward
+    # plus gamma times box 0's best updated value, and the greedy choice goes toward box 1.
+    box_reward = -np.array([[0.0, 6, 9, 1], [6, 0, 3, 7], [9, 3, 0, 10], [1, 7, 10, 0]])  # [t, g]
+    for mode in ("self", "bellman"):
+        c = Commander(3, CommanderConfig(sibling_init=mode, epsilon_start=0.0))
+        c.q[0, 2] = [0.0, -5.0, -8.0]
+        c.updates[0, 2] = [0, 4, 9]
+        c.on_split(0, [0, 3], 1, ["unknown", "unknown"], box_reward=box_reward)
+        if mode == "self":
+            assert c.q[3, 2, 0] == 0.0 and c.q[0, 2, 3] == 0.0
+            assert c.greedy(3, goal_box=2) == 0
+        else:
+            assert c.q[3, 2, 0] == pytest.approx(-9.0 + 0.99 * -5.0)   # r(G_0 | goal in G_2) + gamma max
+            assert c.q[0, 2, 3] == pytest.approx(-10.0 + 0.99 * -5.0)
+            assert c.greedy(3, goal_box=2) == 1
+        assert c.updates[3, 2, 0] == 0                           # still untried
+        assert c.q[3, 2, 2] == -8.0 and c.q[3, 2, 1] == -5.0     # the rest as the paper's transfer
+    # with nothing updated in box 0's row for a goal box, its copies stay
+    c = Commander(3, CommanderConfig(sibling_init="bellman"))
+    c.on_split(0, [0, 3], 1, ["unknown", "unknown"], box_reward=box_reward)
+    assert (c.q[[0, 3]][:, :, [3, 0]] == 0).all()
+
+
+def test_box_rewards_are_minus_the_gap_between_boxes_over_the_goal_coordinates():
+    from star.partition import Partition
+    from star.refine import box_rewards
+
+    # x in [0, 1], [1, 3], [3, 4] (y in [0, 4]); the third coordinate (not the goal's) differs
+    p = Partition([0.0, 0.0, 0.0], [4.0, 4.0, 2.0], [[0, 0, 0], [1, 0, 0], [3, 0, 0]], [[1, 4, 2], [3, 4, 2], [4, 4, 2]])
+    r = box_rewards(p, goal_dim=2)
+    assert r.shape == (3, 3) and (np.diag(r) == 0).all() and r[0, 1] == 0
+    assert r[0, 2] == r[2, 0] == pytest.approx(-2.0)
