@@ -110,10 +110,10 @@ class CommanderConfig:
                                       # evaluation only | "none": no such check (paper)
     goal_box_target: str = "goal"     # the goal's box as target: "goal": the Tutor (GARA's Controller) is
                                       # sent to g* +- 1 inside it (code) | "centre": its centre (paper Sec. 3.1)
-    sibling_init: str = "self"        # a split's children's values toward each other (the paper leaves them
-                                      # unset): "self": G_i's own entry toward G_i (never updated, so 0, which
-                                      # beats every real value) | "bellman": r(child') + gamma max_j Q(G_i, j)
-                                      # over G_i's updated entries (ours)
+    sibling_init: str = "bellman"     # a split's children's values toward each other (the paper leaves them
+                                      # unset): "bellman": r(child') + gamma max_j Q(G_i, j) over G_i's updated
+                                      # entries (ours) | "self": G_i's own entry toward G_i (never updated, so 0,
+                                      # which beats every real value; the default before this option)
     buffer_size: int = 100_000        # the Commander's transitions, which train F_k
     replay: int = 0                   # Q-learning updates on past decisions after each decision (0: online
                                       # only, paper; ours)
