@@ -15,7 +15,7 @@ import sys
 import threading
 from pathlib import Path
 
-DEMO_STEPS = 30_000
+DEMO_STEPS = 40_000
 
 
 class _Fail(Exception):
