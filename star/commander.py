@@ -52,7 +52,10 @@ and their values say more about how often they were tried than about where they 
 
 What the analysis found is `known[i, j]`: +1 reach, -1 no reach, 0 not known. When a box is
 split, the Q-table grows and is transferred (paper App. C.2; the reference code's rule is
-`transfer="code"`).
+`transfer="code"`). The paper's rule leaves the children's entries toward each other unset;
+`sibling_init="bellman"` (ours, the default) gives each one Bellman step from G_i's row (the
+sibling's reward, then gamma times G_i's best updated value), `"self"` copies G_i's entry toward
+itself, never updated and so 0, which the greedy choice then prefers to every real value.
 """
 from __future__ import annotations
 
@@ -208,10 +211,10 @@ class Commander:
     def on_split(self, i: int, children: list[int], target: int, verdicts: list[str], box_reward=None) -> None:
         """Grow the table after box `i` became `children` ([i, N, N+1, ...], as `Partition.split`
         returns), the split having been made for the pair (i, target), target != i;
-        `verdicts[c]` is child c's verdict for reaching `target`. `box_reward` (n_new, n_new):
-        the reward a window ending in box t earns with the task goal in box g, [t, g] (the
-        paper's -distance of g* to the box, g* anywhere in G_g: minus the gap between the two
-        boxes), read with `sibling_init="bellman"`."""
+        `verdicts[c]` is child c's verdict for reaching `target`. `box_reward` (n_new, n_new),
+        [t, g]: the paper's reward of a window ending in box t, -(distance of g* to G_t), with g*
+        at the point of G_g nearest to G_t (minus the gap between the two boxes), read with
+        `sibling_init="bellman"`."""
         if target == i or target in children[1:]:
             raise ValueError(f"on_split: the target {target} of the split pair must be another box than {i}")
         n_old, n_new = self.n, self.n + len(children) - 1
