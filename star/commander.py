@@ -42,6 +42,9 @@ once F_k is trained: Definition 3's condition 3 asks this of every state of G_i,
 per-decision replay of finished runs (benchmarks/star_condition3.py --decisions) found F_k sending
 most decisions' own states outside their targets, which no refinement of G_i can repair. The
 agent computes the mask (`forward`, (n,) bool); the bootstrap ignores it.
+With `bonus=c > 0` (ours), training's greedy choice maximises Q + c / sqrt(1 + n), n the entry's
+Q-learning updates: values learned while the levels below could not yet reach a target, and
+rarely tried since, are tried again; evaluation and the bootstrap read Q alone.
 Greedy ties (siblings of a split share their column) go to the box nearest the task goal.
 
 With `replay=M` (ours), each decision is followed by M Q-learning updates on past decisions drawn
@@ -156,6 +159,8 @@ class Commander:
             tried = cand[self.updates[start, self._g(goal_box), cand] > 0]
             cand = tried if len(tried) else cand
         vals = self.q[start, self._g(goal_box), cand]
+        if self.cfg.bonus > 0 and not evaluating:  # count-based optimism in training's greedy choice
+            vals = vals + self.cfg.bonus / np.sqrt(1.0 + self.updates[start, self._g(goal_box), cand])
         best = cand[vals >= vals.max() - 1e-12 * max(1.0, abs(vals.max()))]
         if tiebreak is not None and len(best) > 1:
             best = best[np.asarray(tiebreak)[best] <= np.asarray(tiebreak)[best].min()]

@@ -110,6 +110,9 @@ class CommanderConfig:
                                       # evaluation only | "none": no such check (paper)
     goal_box_target: str = "goal"     # the goal's box as target: "goal": the Tutor (GARA's Controller) is
                                       # sent to g* +- 1 inside it (code) | "centre": its centre (paper Sec. 3.1)
+    bonus: float = 0.0                # training's greedy choice maximises Q + bonus / sqrt(1 + n), n the entry's
+                                      # updates (count-based optimism, ours; 0: plain Q, paper); evaluation
+                                      # and the bootstrap read Q alone
     sibling_init: str = "bellman"     # a split's children's values toward each other (the paper leaves them
                                       # unset): "bellman": r(child') + gamma max_j Q(G_i, j) over G_i's updated
                                       # entries (ours) | "self": G_i's own entry toward G_i (never updated, so 0,
@@ -366,7 +369,7 @@ RULES: dict[type, dict[str, Rule]] = {
         "revisit": OneOf(("allow", "avoid", "back", "avoid_eval", "back_eval")),
         "in_goal_box": OneOf(("choose", "stay", "stay_eval")),
         "untried": OneOf(("value", "skip", "skip_eval")),
-        "reach_check": OneOf(("none", "forward", "forward_eval")), "sibling_init": OneOf(("self", "bellman")),
+        "reach_check": OneOf(("none", "forward", "forward_eval")), "sibling_init": OneOf(("self", "bellman")), "bonus": NONNEG,
         "replay": COUNT0, "replay_size": COUNT,
         "restrict_exploration": FLAG, "restrict_greedy": FLAG, "avoid_no_reach": FLAG,
         "self_target": OneOf(("goal_box", "always")), "goal_box_target": OneOf(("goal", "centre")),
@@ -698,6 +701,7 @@ SOURCES: dict[str, str] = {
     "commander.in_goal_box": "paper (any target; \"stay\" is ours)",
     "commander.untried": "paper (Q-learning's argmax; \"skip\" and \"skip_eval\" are ours)",
     "commander.reach_check": "paper (no check; \"forward\" and \"forward_eval\" are ours)",
+    "commander.bonus": "paper (plain Q; a count bonus is ours)",
     "commander.sibling_init": "ours (the paper's transfer leaves the children's entries toward each other unset)",
     "commander.gamma": "reference code", "commander.epsilon_start": "paper App. C.1",
     "commander.epsilon_min": "paper App. C.1", "commander.epsilon_decay": "reference code",

@@ -403,3 +403,17 @@ def test_box_rewards_are_minus_the_gap_between_boxes_over_the_goal_coordinates()
     r = box_rewards(p, goal_dim=2)
     assert r.shape == (3, 3) and (np.diag(r) == 0).all() and r[0, 1] == 0
     assert r[0, 2] == r[2, 0] == pytest.approx(-2.0)
+
+
+def test_bonus_makes_training_retry_a_rarely_tried_target_and_leaves_evaluation_alone():
+    # From box 1: box 0 at -5 after 100 updates, box 2 at -6 after 1. With bonus 4 training's
+    # greedy choice reads -5 + 4/sqrt(101) = -4.60 against -6 + 4/sqrt(2) = -3.17 and goes to box
+    # 2; evaluation reads Q alone and goes to box 0; with bonus 0 both go to box 0.
+    for bonus, train_want in ((0.0, 0), (4.0, 2)):
+        c = Commander(4, CommanderConfig(goal_conditioned=False, bonus=bonus, epsilon_start=0.0))
+        c.q[1, 0] = [-5.0, -9.0, -6.0, -9.0]
+        c.updates[1, 0] = [100, 5, 1, 50]
+        assert c.select(1, 3, explore=True) == train_want
+        assert c.select(1, 3, explore=False) == 0
+        c.update(0, 3, 2, reward=0.0, next_start=1, done=False)   # bootstrap: max Q, no bonus
+        assert c.q[0, 0, 2] == pytest.approx(0.01 * 0.99 * -5.0)
