@@ -256,11 +256,11 @@ class Commander:
             if self.cfg.sibling_init == "bellman" and box_reward is not None and self.cfg.goal_conditioned:
                 row, seen = self.q[i], self.updates[i] > 0                         # (goal boxes, n_old)
                 v_i = np.where(seen, row, -np.inf).max(1)[gsrc]                    # (goal boxes new,)
-                ch = np.asarray(children)
-                for c in ch:
-                    for c2 in ch[ch != c]:
-                        val = np.asarray(box_reward, float)[c2] + self.cfg.gamma * v_i
-                        q[c, :, c2] = np.where(np.isfinite(v_i), val, q[c, :, c2])
+                val = np.asarray(box_reward, float) + self.cfg.gamma * v_i         # [sibling, goal box]
+                for c in children:
+                    for c2 in children:
+                        if c2 != c:
+                            q[c, :, c2] = np.where(np.isfinite(v_i), val[c2], q[c, :, c2])
         self.q, self.updates = q, upd
         # What the analysis knew: G_i's rows hold for every part of it; what was known about
         # reaching G_i says little about each child, so those columns become unknown.
