@@ -110,9 +110,10 @@ class CommanderConfig:
                                       # evaluation only | "none": no such check (paper)
     goal_box_target: str = "goal"     # the goal's box as target: "goal": the Tutor (GARA's Controller) is
                                       # sent to g* +- 1 inside it (code) | "centre": its centre (paper Sec. 3.1)
-    bonus: float = 0.0                # training's greedy choice maximises Q + bonus / sqrt(1 + n), n the entry's
-                                      # updates (count-based optimism, ours; 0: plain Q, paper); evaluation
-                                      # and the bootstrap read Q alone
+    bonus: float = 10.0               # training's greedy choice maximises Q + bonus / sqrt(1 + n), n the entry's
+                                      # updates (count-based optimism, ours; per-decision rewards are -1..-15
+                                      # on the twins); 0: plain Q (paper); evaluation and the bootstrap read Q
+                                      # alone
     sibling_init: str = "bellman"     # a split's children's values toward each other (the paper leaves them
                                       # unset): "bellman": r(child') + gamma max_j Q(G_i, j) over G_i's updated
                                       # entries (ours) | "self": G_i's own entry toward G_i (never updated, so 0,
@@ -701,7 +702,7 @@ SOURCES: dict[str, str] = {
     "commander.in_goal_box": "paper (any target; \"stay\" is ours)",
     "commander.untried": "paper (Q-learning's argmax; \"skip\" and \"skip_eval\" are ours)",
     "commander.reach_check": "paper (no check; \"forward\" and \"forward_eval\" are ours)",
-    "commander.bonus": "paper (plain Q; a count bonus is ours)",
+    "commander.bonus": "ours (a count bonus on training's greedy choice; 0: the paper's plain Q)",
     "commander.sibling_init": "ours (the paper's transfer leaves the children's entries toward each other unset)",
     "commander.gamma": "reference code", "commander.epsilon_start": "paper App. C.1",
     "commander.epsilon_min": "paper App. C.1", "commander.epsilon_decay": "reference code",
