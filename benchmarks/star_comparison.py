@@ -39,6 +39,19 @@ TARGETS = {"PointMaze-v0": 0.9, "PointFall-v0": 0.8, "PointMazeCam-v0": 0.7}
 ORDER = ["star", "gara", "hiro", "hrac", "lesson"]
 
 
+EPS = 1e-9  # a mean of per-seed fractions is a float sum: 8 / 10 comes out 0.7999999999999999
+
+
+def at_least(value: float, target: float) -> bool:
+    """value >= target, for means of fractions (so a mean at the target's value meets it)."""
+    return value >= target - EPS
+
+
+def ahead_of(value: float, other: float) -> bool:
+    """value > other by more than the float error of a mean (a tie is not ahead)."""
+    return value > other + EPS
+
+
 def audit(run: str, domain: str) -> dict | None:
     js = Path(run) / "audit_history.json"
     if js.exists() and js.stat().st_mtime >= (Path(run) / "log.csv").stat().st_mtime:  # done since the run ended
@@ -163,11 +176,11 @@ def main(argv=None) -> int:
             continue
         m, _, lates = table[(env, "star")]
         base = {al: table[(env, al)][0] for e, al in table if e == env and al != "star"}
-        is_ahead = bool(base) and all(m > v for v in base.values())
+        is_ahead = bool(base) and all(ahead_of(m, v) for v in base.values())
         ahead += is_ahead
         coll = sum(r["collapse"] for r in groups[(env, "star")])
-        verdicts[env] = {"target": TARGETS.get(env), "mean": m, "met": m >= TARGETS.get(env, 0),
-                         "min_seed": min(lates), "no_seed_below_0.6": min(lates) >= 0.6,
+        verdicts[env] = {"target": TARGETS.get(env), "mean": m, "met": at_least(m, TARGETS.get(env, 0)),
+                         "min_seed": min(lates), "no_seed_below_0.6": at_least(min(lates), 0.6),
                          "late_collapses": coll, "ahead_of_every_baseline": is_ahead,
                          "best_baseline": max(base.items(), key=lambda kv: kv[1]) if base else None}
         print(f"- STAR on {env}: late {m:.2f} (target {TARGETS.get(env)}: {'met' if verdicts[env]['met'] else 'missed'}), "

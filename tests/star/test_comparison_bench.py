@@ -49,3 +49,13 @@ def test_audit_variant_reads_the_variants_episodes_through_verify(tmp_path):
     r = subprocess.run([sys.executable, "-m", "verify", "audit", str(run), "--json"], cwd=REPO,
                        capture_output=True, text=True, timeout=120)
     assert [c["verdict"] for c in json.loads(r.stdout)["checks"] if c["condition"] == 3] == ["holds"]
+
+
+def test_a_mean_at_the_targets_value_meets_it_and_a_tie_is_not_ahead():
+    # ten seeds' late successes in thirtieths summing to 8: the float mean is 0.7999999999999999
+    lates = [1.0, 1.0, 17 / 30, 8 / 30, 1.0, 1.0, 10 / 30, 1.0, 1.0, 25 / 30]
+    m = sum(lates) / len(lates)
+    assert m < 0.8  # what the plain comparison saw
+    assert star_comparison.at_least(m, 0.8)
+    assert not star_comparison.at_least(0.79, 0.8)
+    assert not star_comparison.ahead_of(m, 0.8) and star_comparison.ahead_of(0.81, m)
