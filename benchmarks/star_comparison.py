@@ -199,8 +199,10 @@ def main(argv=None) -> int:
         print(text)
     out = ROOT / "benchmarks" / "results" / f"star_comparison{a.tag}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"roots": a.roots, "runs": runs, "star": verdicts,
-                               "star_ahead_on": ahead, "variants": variants, "condition_3": cond3}, indent=1))
+    part = out.with_name(out.name + ".part")  # atomic: a reader never sees half a file
+    part.write_text(json.dumps({"roots": a.roots, "runs": runs, "star": verdicts,
+                                "star_ahead_on": ahead, "variants": variants, "condition_3": cond3}, indent=1))
+    part.replace(out)
     print(f"\nwrote {out}")
     if not a.no_plot:  # one figure, one column per env (the paper's Figure 2 layout), plus Figure 3 views
         subprocess.run([sys.executable, "-m", "star", "plot", *[r["run"] for r in runs if "stored_from" not in r], "--out",
