@@ -155,12 +155,14 @@ class Commander:
         (or "skip_eval" and `evaluating`), over the candidates whose entry Q-learning has updated,
         where there are any."""
         cand = self.candidates(start, goal_box, self.cfg.restrict_greedy, left, evaluating, forward)
+        g = self._g(goal_box)
+        counts = self.updates[start, g]
         if self.rule("untried", evaluating) == "skip":
-            tried = cand[self.updates[start, self._g(goal_box), cand] > 0]
+            tried = cand[counts[cand] > 0]
             cand = tried if len(tried) else cand
-        vals = self.q[start, self._g(goal_box), cand]
+        vals = self.q[start, g, cand]
         if self.cfg.bonus > 0 and not evaluating:  # count-based optimism in training's greedy choice
-            vals = vals + self.cfg.bonus / np.sqrt(1.0 + self.updates[start, self._g(goal_box), cand])
+            vals = vals + self.cfg.bonus / np.sqrt(1.0 + counts[cand])
         best = cand[vals >= vals.max() - 1e-12 * max(1.0, abs(vals.max()))]
         if tiebreak is not None and len(best) > 1:
             best = best[np.asarray(tiebreak)[best] <= np.asarray(tiebreak)[best].min()]
