@@ -72,6 +72,7 @@ class TutorConfig(TD3Config):
     correction: bool = True           # HIRO's off-policy correction of sampled subgoals
     correction_samples: int = 8       # candidates = original + achieved + this many around the latter
     correction_dtype: str = "bfloat16"  # the candidates' scoring pass only ("float32" for exact)
+    relabel: float = 0.0              # STAR: share of each batch given another target box (star.tutor)
 
 
 @dataclass
@@ -361,7 +362,7 @@ _SAC = {
 RULES: dict[type, dict[str, Rule]] = {
     TD3Config: _TD3,
     TutorConfig: {**_TD3, "correction": FLAG, "correction_samples": COUNT0,
-                  "correction_dtype": OneOf(("bfloat16", "float32"))},
+                  "correction_dtype": OneOf(("bfloat16", "float32")), "relabel": PROB},
     CommanderConfig: {  # lr is a tabular step (q += lr * td): past 1 it overshoots the target
         "k": COUNT, "lr": SOFT, "gamma": DISCOUNT, "epsilon_start": PROB, "epsilon_min": PROB,
         "epsilon_decay": SOFT, "epsilon_schedule": OneOf(("multiplicative", "linear")),
@@ -735,6 +736,7 @@ SOURCES: dict[str, str] = {
     "lesson.phi_warmup": "ours (LESSON code: 'after a warm-up', length not given)",
     "lesson.phi_input": "LESSON code (full observation)",
     "tutor.correction": "paper App. B (HIRO)", "tutor.correction_samples": "reference code (HIRO)",
+    "tutor.relabel": "ours (hindsight target boxes; 0: the paper's Tutor learns from its own targets only)",
     "run.steps": "paper Fig. 2 (5M)", "run.eval_every": "reference code",
     "run.eval_episodes": "reference code",
 }

@@ -9,6 +9,14 @@ HIRO's off-policy correction (Nachum et al., 2018): when a batch is sampled, eac
 is replaced by the candidate that makes the Controller's stored actions most likely under its
 current policy (Gaussian log-likelihood, i.e. smallest squared error): the original subgoal, the
 achieved displacement psi(s_{t+l}) - psi(s_t), and samples around the latter.
+
+Hindsight target boxes (`tutor.relabel`, ours; STAR only): the Tutor's reward depends on the
+window's end state and its target box alone, and the levels below never see the box, so a stored
+window is an equally true sample for any other box. A share `relabel` of each sampled batch gets
+a box drawn uniformly from the contexts the agent passes (the partition's boxes and the goal's
+g* +- 1 box) and the reward that box gives; the rest keeps its own. The Tutor otherwise learns a
+box only from the windows the Commander sent it there: on PointFall-v0 at 80k steps, 149 of its
+8,000 windows had the goal's box as target on the far platform.
 """
 from __future__ import annotations
 
@@ -17,7 +25,14 @@ import torch
 
 from .td3 import TD3, ReplayBuffer
 
-__all__ = ["Tutor", "off_policy_correction"]
+__all__ = ["Tutor", "box_reward", "off_policy_correction"]
+
+
+def box_reward(psi_next: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, scale: float) -> torch.Tensor:
+    """STAR's Tutor reward for reaching psi_next (B, d) when sent to the boxes [lower, upper]
+    (B, d) (paper Sec. 3.1): -||psi_next - Center(G)|| * scale, (B,); the batched twin of
+    `HierarchicalAgent.tutor_reward` (which computes it in float64 as each window closes)."""
+    return -torch.linalg.vector_norm(psi_next - (lower + upper) / 2, dim=-1) * scale
 
 
 def off_policy_correction(policy, psi_idx, obs, next_obs, goal, seq_obs, seq_act, scale,
@@ -56,6 +71,7 @@ class Tutor:
         self.scale = scale.to(dev)
         self._psi_idx = torch.as_tensor(self.psi_idx).to(dev)
         self.correction, self.n_samples = cfg.correction, cfg.correction_samples
+        self.relabel = float(getattr(cfg, "relabel", 0.0))
         self.score_dtype = getattr(torch, cfg.correction_dtype)
         self.td3 = TD3(obs_dim + ctx_dim, self.d, scale, cfg, seed, dev)
         self.td3.buffer = ReplayBuffer(cfg.buffer_size, {
@@ -80,7 +96,10 @@ class Tutor:
                             x2=self._fill(self._x2, next_obs, next_ctx), done=np.array([float(done)], np.float32),
                             seq_obs=np.asarray(seq_obs).reshape(-1), seq_act=np.asarray(seq_act).reshape(-1))
 
-    def update(self, controller) -> None:
+    def update(self, controller, contexts: np.ndarray | None = None) -> None:
+        """`updates_per_step` TD3 steps on batches of the buffer, each corrected (`correction`)
+        and, where `relabel` > 0 and `contexts` (m, 2d) boxes (lower, upper) are given, a share of
+        its rows relabelled to those boxes (module docstring)."""
         buf = self.td3.buffer
         if buf.size < self.cfg.batch_size:
             return
@@ -92,7 +111,25 @@ class Tutor:
                     self._scorer(controller), self._psi_idx, b["x"][:, : self.obs_dim],
                     b["x2"][:, : self.obs_dim], b["a"], b["seq_obs"].view(B, self.l, self.obs_dim),
                     b["seq_act"].view(B, self.l, self.ctrl_act_dim), self.scale, self.n_samples, self.gen))
+            if self.relabel > 0 and contexts is not None and len(contexts):
+                self._relabel(b, torch.as_tensor(contexts, dtype=torch.float32))
             self.td3.update(b)
+
+    def _relabel(self, b: dict, contexts: torch.Tensor) -> None:
+        """In place: rows drawn with probability `relabel` get a box of `contexts` (uniform) as
+        their context, before and after the window, and that box's reward for their end state.
+        Draws on the CPU generator `gen` (saved in the checkpoint)."""
+        B, n = b["x"].shape[0], self.obs_dim
+        rows = (torch.rand(B, generator=self.gen) < self.relabel).nonzero().squeeze(1)
+        if rows.numel() == 0:
+            return
+        ctx = contexts[torch.randint(0, contexts.shape[0], (rows.numel(),), generator=self.gen)]
+        dev = b["x"].device
+        rows, ctx = rows.to(dev), ctx.to(dev)
+        b["x"][rows, n:] = ctx
+        b["x2"][rows, n:] = ctx
+        psi2 = b["x2"][rows][:, self._psi_idx]
+        b["r"][rows, 0] = box_reward(psi2, ctx[:, : self.d], ctx[:, self.d:], self.cfg.reward_scale)
 
     def _scorer(self, controller):
         """The Controller's policy for scoring candidates; in bfloat16 by default (on CPUs with

@@ -24,7 +24,7 @@ from typing import Protocol
 import numpy as np
 
 from ..commander import Commander, PastDecisions
-from ..config import Config
+from ..config import Config, ConfigError
 from ..controller import Controller
 from ..device import torch_device
 from ..forward_model import ForwardModel, TransitionStore
@@ -71,6 +71,9 @@ class HierarchicalAgent:
             self.fm = ForwardModel(self.spec.low, self.spec.high, cfg.forward_model, seed)
             c = cfg.commander
             self.past = PastDecisions(c.replay_size, self.d, self.spec.goal_dim, seed + 29) if c.replay else None
+        if cfg.tutor.relabel > 0 and not (self.use_tutor and self.tutor_context == "box"):
+            raise ConfigError(f"config key 'tutor.relabel': {cfg.run.algo} has no Tutor sent to target boxes "
+                              f"(only STAR's is), so there is nothing to relabel; got {cfg.tutor.relabel}")
         if self.use_tutor:
             ctx = 2 * self.d if self.tutor_context == "box" else self.spec.goal_dim
             self.tutor = Tutor(self.obs_dim, ctx, self.psi_idx, self.spec.subgoal_scale, self.l, self.act_dim,
@@ -175,9 +178,19 @@ class HierarchicalAgent:
 
     def tutor_reward(self, tut: dict, next_obs) -> float:
         if self.tutor_context == "box":
-            c = (self.cmd["lo"] + self.cmd["hi"]) / 2
+            c = (self.cmd["lo"] + self.cmd["hi"]) / 2  # star.tutor.box_reward, in float64
             return -float(np.linalg.norm(next_obs[self.psi_idx] - c)) * self.cfg.tutor.reward_scale
         return tut["rext"] * self.cfg.tutor.reward_scale
+
+    def _relabel_contexts(self) -> np.ndarray | None:
+        """(m, 2d) the target boxes a relabelled Tutor window may get (`tutor.relabel`): every box
+        of the partition and the box `_target_box` sends the levels below to for the goal's box
+        (g* +- 1 inside it); None where the option is off."""
+        if self.cfg.tutor.relabel <= 0:
+            return None
+        p, gbox = self.partition, self._goal_box()
+        lo, hi = self._target_box(gbox, gbox)
+        return np.concatenate([np.concatenate([p.lowers, p.uppers], 1), np.concatenate([lo, hi])[None]], 0)
 
     def observe(self, obs, action, reward, next_obs, info, learn: bool = True) -> None:
         self.task_goal = np.asarray(info["goal"], dtype=float)
@@ -197,7 +210,7 @@ class HierarchicalAgent:
         if learn:
             self.controller.update()
             if self.use_tutor and self.t % self.l == 0:
-                self.tutor.update(self.controller)
+                self.tutor.update(self.controller, self._relabel_contexts() if self.tutor_context == "box" else None)
 
     def reset(self, obs, info) -> None:
         """Call after env.reset: the task goal is part of the Commander's and HIRO's input."""
