@@ -73,6 +73,7 @@ class TutorConfig(TD3Config):
     correction_samples: int = 8       # candidates = original + achieved + this many around the latter
     correction_dtype: str = "bfloat16"  # the candidates' scoring pass only ("float32" for exact)
     relabel: float = 0.0              # STAR: share of each batch given another target box (star.tutor)
+    context: str = "absolute"         # STAR: the target box as (lower, upper) or as "relative" to psi(s)
 
 
 @dataclass
@@ -362,7 +363,8 @@ _SAC = {
 RULES: dict[type, dict[str, Rule]] = {
     TD3Config: _TD3,
     TutorConfig: {**_TD3, "correction": FLAG, "correction_samples": COUNT0,
-                  "correction_dtype": OneOf(("bfloat16", "float32")), "relabel": PROB},
+                  "correction_dtype": OneOf(("bfloat16", "float32")), "relabel": PROB,
+                  "context": OneOf(("absolute", "relative"))},
     CommanderConfig: {  # lr is a tabular step (q += lr * td): past 1 it overshoots the target
         "k": COUNT, "lr": SOFT, "gamma": DISCOUNT, "epsilon_start": PROB, "epsilon_min": PROB,
         "epsilon_decay": SOFT, "epsilon_schedule": OneOf(("multiplicative", "linear")),
@@ -737,6 +739,7 @@ SOURCES: dict[str, str] = {
     "lesson.phi_input": "LESSON code (full observation)",
     "tutor.correction": "paper App. B (HIRO)", "tutor.correction_samples": "reference code (HIRO)",
     "tutor.relabel": "ours (hindsight target boxes; 0: the paper's Tutor learns from its own targets only)",
+    "tutor.context": "reference code (the box's bounds as input; relative to psi(s) is ours)",
     "run.steps": "paper Fig. 2 (5M)", "run.eval_every": "reference code",
     "run.eval_episodes": "reference code",
 }

@@ -72,6 +72,7 @@ class Tutor:
         self._psi_idx = torch.as_tensor(self.psi_idx).to(dev)
         self.correction, self.n_samples = cfg.correction, cfg.correction_samples
         self.relabel = float(getattr(cfg, "relabel", 0.0))
+        self.relative = getattr(cfg, "context", "absolute") == "relative"  # box contexts as (lo, hi) - psi
         self.score_dtype = getattr(torch, cfg.correction_dtype)
         self.td3 = TD3(obs_dim + ctx_dim, self.d, scale, cfg, seed, dev)
         self.td3.buffer = ReplayBuffer(cfg.buffer_size, {
@@ -126,9 +127,13 @@ class Tutor:
         ctx = contexts[torch.randint(0, contexts.shape[0], (rows.numel(),), generator=self.gen)]
         dev = b["x"].device
         rows, ctx = rows.to(dev), ctx.to(dev)
-        b["x"][rows, n:] = ctx
-        b["x2"][rows, n:] = ctx
-        psi2 = b["x2"][rows][:, self._psi_idx]
+        psi, psi2 = b["x"][rows][:, self._psi_idx], b["x2"][rows][:, self._psi_idx]
+        if self.relative:  # each row's box seen from its own state, before and after the window
+            b["x"][rows, n:] = ctx - psi.repeat(1, 2)
+            b["x2"][rows, n:] = ctx - psi2.repeat(1, 2)
+        else:
+            b["x"][rows, n:] = ctx
+            b["x2"][rows, n:] = ctx
         b["r"][rows, 0] = box_reward(psi2, ctx[:, : self.d], ctx[:, self.d:], self.cfg.reward_scale)
 
     def _scorer(self, controller):

@@ -71,9 +71,13 @@ class HierarchicalAgent:
             self.fm = ForwardModel(self.spec.low, self.spec.high, cfg.forward_model, seed)
             c = cfg.commander
             self.past = PastDecisions(c.replay_size, self.d, self.spec.goal_dim, seed + 29) if c.replay else None
-        if cfg.tutor.relabel > 0 and not (self.use_tutor and self.tutor_context == "box"):
+        boxed = self.use_tutor and self.tutor_context == "box"
+        if cfg.tutor.relabel > 0 and not boxed:
             raise ConfigError(f"config key 'tutor.relabel': {cfg.run.algo} has no Tutor sent to target boxes "
                               f"(only STAR's is), so there is nothing to relabel; got {cfg.tutor.relabel}")
+        if cfg.tutor.context != "absolute" and not boxed:
+            raise ConfigError(f"config key 'tutor.context': {cfg.run.algo} has no Tutor sent to target boxes "
+                              f"(only STAR's is); got {cfg.tutor.context!r}")
         if self.use_tutor:
             ctx = 2 * self.d if self.tutor_context == "box" else self.spec.goal_dim
             self.tutor = Tutor(self.obs_dim, ctx, self.psi_idx, self.spec.subgoal_scale, self.l, self.act_dim,
@@ -113,7 +117,7 @@ class HierarchicalAgent:
         if self.use_commander and self.t % self.k == 0:
             self._decide(obs, psi, explore)
         if self.use_tutor and self.t % self.l == 0:
-            ctx = self._context()
+            ctx = self._context(psi)
             delta = self.tutor.act(obs, ctx, explore)
             self.tut = {"obs": obs.copy(), "ctx": ctx, "delta": delta, "seq_obs": np.zeros((self.l, self.obs_dim)),
                         "seq_act": np.zeros((self.l, self.act_dim)), "n": 0, "rext": 0.0}
@@ -171,9 +175,17 @@ class HierarchicalAgent:
             lo[:gd], hi[:gd] = np.maximum(lo[:gd], g - 1.0), np.minimum(hi[:gd], g + 1.0)
         return lo, hi
 
-    def _context(self) -> np.ndarray:
+    def _context(self, psi: np.ndarray | None = None) -> np.ndarray:
+        """The Tutor's context at psi(s) = `psi`: the target box (lower, upper), or with
+        `tutor.context=relative` (lower - psi, upper - psi), the box seen from the state as the
+        Controller sees its subgoal; HIRO's: the task goal."""
         if self.tutor_context == "box":
-            return np.concatenate([self.cmd["lo"], self.cmd["hi"]])
+            lo, hi = self.cmd["lo"], self.cmd["hi"]
+            if self.cfg.tutor.context == "relative":
+                if psi is None:
+                    raise ValueError("_context: tutor.context=relative needs the state's psi")
+                lo, hi = lo - psi, hi - psi
+            return np.concatenate([lo, hi])
         return np.asarray(self.task_goal, dtype=float)
 
     def tutor_reward(self, tut: dict, next_obs) -> float:
@@ -223,7 +235,10 @@ class HierarchicalAgent:
         if tut is None or not getattr(self, "_learn", False) or tut["n"] < self.l:
             return
         r = self.tutor_reward(tut, obs)
-        self.tutor.observe(tut["obs"], tut["ctx"], tut["delta"], r, obs, tut["ctx"], tut["seq_obs"], tut["seq_act"])
+        # the window's target box, seen from its end state (the same box: the Commander has not moved on)
+        relative = self.tutor_context == "box" and self.cfg.tutor.context == "relative"
+        ctx2 = self._context(obs[self.psi_idx]) if relative else tut["ctx"]
+        self.tutor.observe(tut["obs"], tut["ctx"], tut["delta"], r, obs, ctx2, tut["seq_obs"], tut["seq_act"])
 
     def _close_commander(self, obs) -> None:
         cmd, self.cmd = self.cmd, None

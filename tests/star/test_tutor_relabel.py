@@ -106,3 +106,53 @@ def test_relabelling_is_refused_where_no_tutor_is_sent_to_boxes(algo):
 def test_a_share_outside_zero_one_is_refused_when_the_config_is_built():
     with pytest.raises(ConfigError, match="tutor.relabel"):
         Config.for_env("PointMaze-v0", "star").override({"tutor.relabel": 1.5})
+
+
+# ----------------------------------------------------------------------------- tutor.context=relative
+def test_relative_contexts_are_the_box_seen_from_the_window_start_and_end():
+    cfg = Config.for_env("PointFall-v0", "star").override({"tutor.context": "relative", "run.start_steps": 0})
+    env = gym.make("PointFall-v0", goal_mode="eval")
+    agent = make_agent("star", cfg, env)
+    obs, info = env.reset(seed=0)
+    agent.reset(obs, info)
+    start = obs.copy()
+    for _ in range(agent.l + 1):  # one whole window, closed as the next one opens
+        a = agent.act(obs, explore=True)
+        if agent.t == 0:
+            lo, hi = agent.cmd["lo"].copy(), agent.cmd["hi"].copy()
+        nxt, r, term, trunc, info = env.step(a)
+        agent.observe(obs, a, r, nxt, info)
+        if agent.t == agent.l:
+            end = nxt.copy()
+        obs = nxt
+    buf = agent.tutor.td3.buffer
+    assert buf.size == 1
+    n, psi = agent.obs_dim, agent.psi_idx
+    x, x2 = buf.data["x"][0].numpy(), buf.data["x2"][0].numpy()
+    assert np.allclose(x[n:], np.r_[lo - start[psi], hi - start[psi]], atol=1e-5)
+    assert np.allclose(x2[n:], np.r_[lo - end[psi], hi - end[psi]], atol=1e-5)
+    assert np.isclose(buf.data["r"][0, 0].item(), -np.linalg.norm(end[psi] - (lo + hi) / 2) * cfg.tutor.reward_scale,
+                      atol=1e-5)
+
+
+def test_relabelled_relative_rows_see_the_new_box_from_their_own_states():
+    cfg = TutorConfig(hidden=(8,), batch_size=64, correction=False, relabel=1.0, reward_scale=0.1, context="relative")
+    t = Tutor(OBS, 2 * D, [0, 1], np.array([10.0, 10.0]), L, A, cfg, seed=3)
+    rng = np.random.default_rng(0)
+    for _ in range(128):
+        t.observe(rng.normal(size=OBS) * 5, STORED, rng.normal(size=D), -7.0, rng.normal(size=OBS) * 5, STORED,
+                  np.zeros((L, OBS)), np.zeros((L, A)))
+    b = _batch_seen(t, CONTEXTS)
+    psi, psi2 = b["x"][:, :D].numpy(), b["x2"][:, :D].numpy()
+    box = b["x"][:, OBS:].numpy() + np.tile(psi, 2)  # back in absolute coordinates
+    assert np.allclose(b["x2"][:, OBS:].numpy() + np.tile(psi2, 2), box, atol=1e-5)
+    assert all(np.any(np.all(np.isclose(CONTEXTS, c, atol=1e-5), 1)) for c in box)
+    want = -np.linalg.norm(psi2 - (box[:, :D] + box[:, D:]) / 2, axis=1) * 0.1
+    assert np.allclose(b["r"][:, 0].numpy(), want, atol=1e-5)
+
+
+@pytest.mark.parametrize("algo", ["hiro", "hrac", "gara"])
+def test_a_relative_context_is_refused_where_no_tutor_is_sent_to_boxes(algo):
+    cfg = Config.for_env("PointMaze-v0", algo).override({"tutor.context": "relative"})
+    with pytest.raises(ConfigError, match="tutor.context.*relative"):
+        make_agent(algo, cfg, gym.make("PointMaze-v0"))
