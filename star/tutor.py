@@ -17,6 +17,10 @@ a box drawn uniformly from the contexts the agent passes (the partition's boxes 
 g* +- 1 box) and the reward that box gives; the rest keeps its own. The Tutor otherwise learns a
 box only from the windows the Commander sent it there: on PointFall-v0 at 80k steps, 149 of its
 8,000 windows had the goal's box as target on the far platform.
+
+`tutor.context=relative` (ours; STAR only): the agent passes the box as (lower - psi(s), upper -
+psi(s)), the window's end as seen from its end state; relabelled rows get the new box seen from
+their own states. Both options are off by default and measured in docs/results.md.
 """
 from __future__ import annotations
 
@@ -71,8 +75,8 @@ class Tutor:
         self.scale = scale.to(dev)
         self._psi_idx = torch.as_tensor(self.psi_idx).to(dev)
         self.correction, self.n_samples = cfg.correction, cfg.correction_samples
-        self.relabel = float(getattr(cfg, "relabel", 0.0))
-        self.relative = getattr(cfg, "context", "absolute") == "relative"  # box contexts as (lo, hi) - psi
+        self.relabel = float(cfg.relabel)
+        self.relative = cfg.context == "relative"  # box contexts as (lower, upper) - psi(s)
         self.score_dtype = getattr(torch, cfg.correction_dtype)
         self.td3 = TD3(obs_dim + ctx_dim, self.d, scale, cfg, seed, dev)
         self.td3.buffer = ReplayBuffer(cfg.buffer_size, {
