@@ -68,8 +68,9 @@ from .config import CommanderConfig
 
 __all__ = ["Commander", "PastDecisions", "REACH", "NO_REACH", "UNKNOWN"]
 
-# The training value of a decision rule set to "X_eval" (Commander.rule): its field's default.
-_DEFAULTS = {name: getattr(CommanderConfig(), name) for name in ("in_goal_box", "revisit", "untried", "reach_check")}
+# The training value of a decision rule set to "X_eval" (Commander.rule): the paper's rule (not the
+# field's default, which for `revisit` is itself "avoid_eval").
+_PAPER = {"in_goal_box": "choose", "revisit": "allow", "untried": "value", "reach_check": "none"}
 
 CODE_FILL = -1000.0  # the reference code's value for new Q entries
 REACH, NO_REACH, UNKNOWN = 1, -1, 0
@@ -105,8 +106,8 @@ class Commander:
         value "X_eval" is "X" in evaluation (`evaluating`) and the field's default (the paper's
         rule) in training, where it leaves the bootstrap, exploration and greedy choices alone."""
         value = getattr(self.cfg, name)
-        if value.endswith("_eval"):
-            return value[: -len("_eval")] if evaluating else _DEFAULTS[name]
+        if value.endswith("_eval"):  # "X_eval": X when evaluating, the paper's rule in training
+            return value[: -len("_eval")] if evaluating else _PAPER[name]
         return value
 
     def candidates(self, start: int, goal_box: int, restrict: bool = True, left=(), evaluating: bool = False,

@@ -95,10 +95,10 @@ class CommanderConfig:
                                       # G_i is known to reach" (paper App. C.1)
     avoid_no_reach: bool = True       # with no box known reachable, skip those found unreachable (ours)
     unoccupied_targets: str = "allow"  # "skip": never target a box no decision began or ended in (ours)
-    revisit: str = "allow"            # "avoid": never target a box this episode's trajectory already left
+    revisit: str = "avoid_eval"       # "avoid": never target a box this episode's trajectory already left
                                       # (the goal's box excepted; Definition 3's condition 2; ours) | "back":
-                                      # never the box it left last | "avoid_eval", "back_eval": so in
-                                      # evaluation only
+                                      # never the box it left last | "avoid_eval" (default), "back_eval": so
+                                      # in evaluation only | "allow": any box (paper)
     self_target: str = "goal_box"     # "goal_box": target the box it is in only when that holds g* (code)
                                       # | "always": any box, its own included
     in_goal_box: str = "choose"       # from the goal's box: "choose" any target (paper) | "stay": the goal's
@@ -701,7 +701,7 @@ SOURCES: dict[str, str] = {
     "run.l": T1, "commander.k": "paper App. C.1", "commander.lr": "paper App. C.1",
     "commander.step_size": "paper App. C.1 (constant lr; \"visits\" is ours)",
     "commander.unoccupied_targets": "paper (any box; \"skip\" is ours)",
-    "commander.revisit": "paper (any box; \"avoid\" and \"back\" are ours)",
+    "commander.revisit": "ours (avoid_eval: in evaluation never a box the episode has left; training as the paper's \"allow\")",
     "commander.in_goal_box": "paper (any target; \"stay\" is ours)",
     "commander.untried": "paper (Q-learning's argmax; \"skip\" and \"skip_eval\" are ours)",
     "commander.reach_check": "paper (no check; \"forward\" and \"forward_eval\" are ours)",

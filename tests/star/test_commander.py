@@ -417,3 +417,21 @@ def test_bonus_makes_training_retry_a_rarely_tried_target_and_leaves_evaluation_
         assert c.select(1, 3, explore=False) == 0
         c.update(0, 3, 2, reward=0.0, next_start=1, done=False)   # bootstrap: max Q, no bonus
         assert c.q[0, 0, 2] == pytest.approx(0.01 * 0.99 * -5.0)
+
+
+def test_the_default_revisit_rule_avoids_in_evaluation_and_trains_as_the_papers(tmp_path):
+    """commander.revisit defaults to "avoid_eval": a default run trains exactly as one with the
+    paper's "allow", and its evaluations are that run's `avoid` variant, evaluation for evaluation."""
+    from star.train import Trainer
+    from test_train import _cfg
+
+    assert CommanderConfig().revisit == "avoid_eval"
+    c = Commander(4, CommanderConfig(goal_conditioned=False))
+    assert c.rule("revisit") == "allow" and c.rule("revisit", evaluating=True) == "avoid"
+    paper = Trainer(_cfg(steps=1500, **{"commander.revisit": "allow", "run.eval_variants": "avoid: commander.revisit=avoid"}),
+                    tmp_path / "paper", progress=False, tensorboard=False).learn()
+    default = Trainer(_cfg(steps=1500), tmp_path / "default", progress=False, tensorboard=False).learn()
+    for a, b in zip(paper.rows, default.rows):
+        assert (b["success"], b["eval_distance"]) == (a["success_avoid"], a["eval_distance_avoid"])
+        assert (b["ctrl_dist"], b["boxes"], b["epsilon"]) == (a["ctrl_dist"], a["boxes"], a["epsilon"])
+    np.testing.assert_array_equal(paper.agent.commander.q, default.agent.commander.q)
