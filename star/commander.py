@@ -103,8 +103,8 @@ class Commander:
     # ----------------------------------------------------------------------------- choosing
     def rule(self, name: str, evaluating: bool = False) -> str:
         """The value of decision rule `name` ("in_goal_box", "revisit", "untried") as it acts now: a
-        value "X_eval" is "X" in evaluation (`evaluating`) and the field's default (the paper's
-        rule) in training, where it leaves the bootstrap, exploration and greedy choices alone."""
+        value "X_eval" is "X" in evaluation (`evaluating`) and the paper's rule (`_PAPER`) in
+        training, where it leaves the bootstrap, exploration and greedy choices alone."""
         value = getattr(self.cfg, name)
         if value.endswith("_eval"):  # "X_eval": X when evaluating, the paper's rule in training
             return value[: -len("_eval")] if evaluating else _PAPER[name]

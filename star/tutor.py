@@ -131,9 +131,9 @@ class Tutor:
         ctx = contexts[torch.randint(0, contexts.shape[0], (rows.numel(),), generator=self.gen)]
         dev = b["x"].device
         rows, ctx = rows.to(dev), ctx.to(dev)
-        psi, psi2 = b["x"][rows][:, self._psi_idx], b["x2"][rows][:, self._psi_idx]
+        psi2 = b["x2"][rows][:, self._psi_idx]
         if self.relative:  # each row's box seen from its own state, before and after the window
-            b["x"][rows, n:] = ctx - psi.repeat(1, 2)
+            b["x"][rows, n:] = ctx - b["x"][rows][:, self._psi_idx].repeat(1, 2)
             b["x2"][rows, n:] = ctx - psi2.repeat(1, 2)
         else:
             b["x"][rows, n:] = ctx

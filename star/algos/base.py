@@ -222,7 +222,7 @@ class HierarchicalAgent:
         if learn:
             self.controller.update()
             if self.use_tutor and self.t % self.l == 0:
-                self.tutor.update(self.controller, self._relabel_contexts() if self.tutor_context == "box" else None)
+                self.tutor.update(self.controller, self._relabel_contexts())  # None unless relabelling (STAR only)
 
     def reset(self, obs, info) -> None:
         """Call after env.reset: the task goal is part of the Commander's and HIRO's input."""
@@ -236,8 +236,7 @@ class HierarchicalAgent:
             return
         r = self.tutor_reward(tut, obs)
         # the window's target box, seen from its end state (the same box: the Commander has not moved on)
-        relative = self.tutor_context == "box" and self.cfg.tutor.context == "relative"
-        ctx2 = self._context(obs[self.psi_idx]) if relative else tut["ctx"]
+        ctx2 = self._context(obs[self.psi_idx]) if self.cfg.tutor.context == "relative" else tut["ctx"]  # STAR only
         self.tutor.observe(tut["obs"], tut["ctx"], tut["delta"], r, obs, ctx2, tut["seq_obs"], tut["seq_act"])
 
     def _close_commander(self, obs) -> None:
