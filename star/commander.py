@@ -27,7 +27,12 @@ Which targets it may choose from box G_i (`candidates`), in order:
   are <= 0, entries start at 0) is still above staying's (PointFall seed 3: -1.41 after 6 updates
   against -1.45 after 153), and success is measured at the episode's last step. Bootstrap and
   exploration see the same single candidate, so the goal's box is absorbing for the Commander.
-Each of `in_goal_box`, `revisit` and `untried` also takes "X_eval" ("stay_eval", "back_eval", ...):
+- with `retry="avoid"` (ours), never a target that an earlier decision of this episode chose from
+  the same box and that ended its window back in that box (`failed`: no abstract transition was
+  made; the goal's box excepted): the greedy policy is deterministic, so from a box it stays in it
+  would choose the same target again for the rest of the episode (PointFall-v0: a box under the
+  start platform that no state reaches, targeted from the platform above it for 470 steps).
+Each of `in_goal_box`, `revisit`, `retry` and `untried` also takes "X_eval" ("stay_eval", "back_eval", ...):
 the rule X in evaluation only, the paper's in training (`Commander.rule`), so that a rule for the
 greedy policy one evaluates leaves what is learned as without it.
 With `untried="skip"` (ours), the greedy choice passes over targets whose entry was never updated
@@ -70,7 +75,7 @@ __all__ = ["Commander", "PastDecisions", "REACH", "NO_REACH", "UNKNOWN"]
 
 # The training value of a decision rule set to "X_eval" (Commander.rule): the paper's rule (not the
 # field's default, which for `revisit` is itself "avoid_eval").
-_PAPER = {"in_goal_box": "choose", "revisit": "allow", "untried": "value", "reach_check": "none"}
+_PAPER = {"in_goal_box": "choose", "revisit": "allow", "retry": "allow", "untried": "value", "reach_check": "none"}
 
 CODE_FILL = -1000.0  # the reference code's value for new Q entries
 REACH, NO_REACH, UNKNOWN = 1, -1, 0
@@ -111,10 +116,11 @@ class Commander:
         return value
 
     def candidates(self, start: int, goal_box: int, restrict: bool = True, left=(), evaluating: bool = False,
-                   forward=None) -> np.ndarray:
+                   forward=None, failed=()) -> np.ndarray:
         """The targets allowed from `start` (see the module docstring); never empty. `left`: the
         boxes this episode has left, in the order it left them (read with `revisit` "avoid": all,
-        "back": the last); `evaluating`: the choice is an evaluation's (see `rule`); `forward`:
+        "back": the last); `failed`: the targets this episode chose from `start` whose windows
+        ended in `start` (read with `retry` "avoid"); `evaluating`: the choice is an evaluation's (see `rule`); `forward`:
         (n,) bool, the targets F_k predicts this decision's state reaches (read with
         `reach_check` "forward"; None: not known)."""
         if self.rule("in_goal_box", evaluating) == "stay" and start == goal_box:
@@ -134,6 +140,11 @@ class Commander:
             fresh[[b for b in gone if b not in (start, goal_box)]] = False
             if fresh.any():
                 ok = fresh
+        if len(failed) and self.rule("retry", evaluating) == "avoid":
+            untried = ok.copy()
+            untried[[b for b in failed if b != goal_box]] = False
+            if untried.any():
+                ok = untried
         if forward is not None and self.rule("reach_check", evaluating) == "forward":
             reached = ok & np.asarray(forward, bool)
             if reached.any():
@@ -150,12 +161,13 @@ class Commander:
                 return np.flatnonzero(some)
         return np.flatnonzero(ok)
 
-    def greedy(self, start: int, goal_box: int, tiebreak=None, left=(), evaluating: bool = False, forward=None) -> int:
+    def greedy(self, start: int, goal_box: int, tiebreak=None, left=(), evaluating: bool = False, forward=None,
+               failed=()) -> int:
         """argmax of Q over the candidates; ties go to the smallest `tiebreak` (n,) value (the
         distance of each box to the task goal), then to the lowest index. With `untried="skip"`
         (or "skip_eval" and `evaluating`), over the candidates whose entry Q-learning has updated,
         where there are any."""
-        cand = self.candidates(start, goal_box, self.cfg.restrict_greedy, left, evaluating, forward)
+        cand = self.candidates(start, goal_box, self.cfg.restrict_greedy, left, evaluating, forward, failed)
         g = self._g(goal_box)
         counts = self.updates[start, g]
         if self.rule("untried", evaluating) == "skip":
@@ -169,11 +181,12 @@ class Commander:
             best = best[np.asarray(tiebreak)[best] <= np.asarray(tiebreak)[best].min()]
         return int(best[0])
 
-    def select(self, start: int, goal_box: int, explore: bool = True, tiebreak=None, left=(), forward=None) -> int:
+    def select(self, start: int, goal_box: int, explore: bool = True, tiebreak=None, left=(), forward=None,
+               failed=()) -> int:
         if explore and self.rng.random() < self.epsilon:
             return int(self.rng.choice(self.candidates(start, goal_box, self.cfg.restrict_exploration, left,
-                                                       forward=forward)))
-        return self.greedy(start, goal_box, tiebreak, left, evaluating=not explore, forward=forward)
+                                                       forward=forward, failed=failed)))
+        return self.greedy(start, goal_box, tiebreak, left, evaluating=not explore, forward=forward, failed=failed)
 
     # ----------------------------------------------------------------------------- learning
     def update(self, start: int, goal_box: int, target: int, reward: float, next_start: int, done: bool) -> float:

@@ -74,6 +74,8 @@ class TutorConfig(TD3Config):
     correction_dtype: str = "bfloat16"  # the candidates' scoring pass only ("float32" for exact)
     relabel: float = 0.0              # STAR: share of each batch given another target box (star.tutor)
     context: str = "absolute"         # STAR: the target box as (lower, upper) or as "relative" to psi(s)
+    clip_subgoal: bool = False        # psi(s) + the Tutor's offset clipped to the psi box before the Controller
+                                      # sees it (ours; False: the paper's subgoal, which may lie beyond a wall)
 
 
 @dataclass
@@ -99,6 +101,9 @@ class CommanderConfig:
                                       # (the goal's box excepted; Definition 3's condition 2; ours) | "back":
                                       # never the box it left last | "avoid_eval" (default), "back_eval": so
                                       # in evaluation only | "allow": any box (paper)
+    retry: str = "allow"              # "avoid": never target again from a box a target whose window, begun
+                                      # there this episode, ended there (the goal's box excepted; ours) |
+                                      # "avoid_eval": so in evaluation only | "allow": any (paper)
     self_target: str = "goal_box"     # "goal_box": target the box it is in only when that holds g* (code)
                                       # | "always": any box, its own included
     in_goal_box: str = "choose"       # from the goal's box: "choose" any target (paper) | "stay": the goal's
@@ -364,13 +369,14 @@ RULES: dict[type, dict[str, Rule]] = {
     TD3Config: _TD3,
     TutorConfig: {**_TD3, "correction": FLAG, "correction_samples": COUNT0,
                   "correction_dtype": OneOf(("bfloat16", "float32")), "relabel": PROB,
-                  "context": OneOf(("absolute", "relative"))},
+                  "context": OneOf(("absolute", "relative")), "clip_subgoal": FLAG},
     CommanderConfig: {  # lr is a tabular step (q += lr * td): past 1 it overshoots the target
         "k": COUNT, "lr": SOFT, "gamma": DISCOUNT, "epsilon_start": PROB, "epsilon_min": PROB,
         "epsilon_decay": SOFT, "epsilon_schedule": OneOf(("multiplicative", "linear")),
         "reward": OneOf(("paper", "code")), "goal_conditioned": FLAG, "transfer": OneOf(("paper", "code")),
         "step_size": OneOf(("constant", "visits")), "unoccupied_targets": OneOf(("allow", "skip")),
         "revisit": OneOf(("allow", "avoid", "back", "avoid_eval", "back_eval")),
+        "retry": OneOf(("allow", "avoid", "avoid_eval")),
         "in_goal_box": OneOf(("choose", "stay", "stay_eval")),
         "untried": OneOf(("value", "skip", "skip_eval")),
         "reach_check": OneOf(("none", "forward", "forward_eval")), "sibling_init": OneOf(("self", "bellman")), "bonus": NONNEG,
@@ -472,7 +478,8 @@ def read_value(key: str, value: Any) -> Any:
 
 # What an evaluation variant (`run.eval_variants`) may set: the Commander's decision rules, which
 # change which target its greedy choice picks from what it has learned, and nothing it learns.
-EVAL_VARIANT_KEYS = ("commander.in_goal_box", "commander.revisit", "commander.untried", "commander.reach_check",
+EVAL_VARIANT_KEYS = ("commander.in_goal_box", "commander.revisit", "commander.retry", "commander.untried",
+                     "commander.reach_check",
                      "commander.restrict_greedy",
                      "commander.self_target", "commander.goal_box_target", "commander.unoccupied_targets",
                      "commander.avoid_no_reach")
@@ -702,6 +709,7 @@ SOURCES: dict[str, str] = {
     "commander.step_size": "paper App. C.1 (constant lr; \"visits\" is ours)",
     "commander.unoccupied_targets": "paper (any box; \"skip\" is ours)",
     "commander.revisit": "ours (avoid_eval: in evaluation never a box the episode has left; training as the paper's \"allow\")",
+    "commander.retry": "paper (\"allow\": a target may be chosen again after a window that stayed in its box; \"avoid\" is ours)",
     "commander.in_goal_box": "paper (any target; \"stay\" is ours)",
     "commander.untried": "paper (Q-learning's argmax; \"skip\" and \"skip_eval\" are ours)",
     "commander.reach_check": "paper (no check; \"forward\" and \"forward_eval\" are ours)",
@@ -740,6 +748,7 @@ SOURCES: dict[str, str] = {
     "tutor.correction": "paper App. B (HIRO)", "tutor.correction_samples": "reference code (HIRO)",
     "tutor.relabel": "ours (hindsight target boxes; 0: the paper's Tutor learns from its own targets only)",
     "tutor.context": "reference code (the box's bounds as input; relative to psi(s) is ours)",
+    "tutor.clip_subgoal": "paper (no clip: HIRO's subgoal psi(s) + offset; clipped to the psi box is ours)",
     "run.steps": "paper Fig. 2 (5M)", "run.eval_every": "reference code",
     "run.eval_episodes": "reference code",
 }

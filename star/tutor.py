@@ -21,6 +21,13 @@ box only from the windows the Commander sent it there: on PointFall-v0 at 80k st
 `tutor.context=relative` (ours; STAR only): the agent passes the box as (lower - psi(s), upper -
 psi(s)), the window's end as seen from its end state; relabelled rows get the new box seen from
 their own states. Both options are off by default and measured in docs/results.md.
+
+`tutor.clip_subgoal` (ours; every Tutor): the Controller is given psi(s) + offset clipped to the
+psi box (`Tutor.subgoal`), the offset stays the Tutor's action, and the off-policy correction
+scores its candidates clipped, as the Controller saw them. Unclipped, a subgoal may lie beyond
+the maze's outer wall, where the Controller's reward -||g - psi(s')|| is spent pushing into the
+wall: on PointFall-v0 a Tutor sent to the goal asked for y = 35 at the top wall (y <= 27.5), and
+the point came to rest at x = 5, 5.0 from the goal (success needs < 5).
 """
 from __future__ import annotations
 
@@ -40,11 +47,14 @@ def box_reward(psi_next: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor,
 
 
 def off_policy_correction(policy, psi_idx, obs, next_obs, goal, seq_obs, seq_act, scale,
-                          n_samples: int = 8, generator: torch.Generator | None = None) -> torch.Tensor:
+                          n_samples: int = 8, generator: torch.Generator | None = None,
+                          bounds: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
     """The best subgoal candidate per transition.
 
     obs, next_obs: (B, n); goal: (B, d) stored relative subgoals; seq_obs: (B, l, n) the states
     of the window, seq_act: (B, l, A) the Controller's actions; policy: (.., n + d) -> (.., A).
+    `bounds` (low, high) of shape (d,): the absolute subgoals are clipped to them before they are
+    scored, as the Controller saw them (`tutor.clip_subgoal`).
     Returns (B, d), on the device of `obs`; the samples' noise is drawn on the CPU (`generator`
     is a CPU one) and copied there."""
     B, l, n = seq_obs.shape
@@ -55,6 +65,8 @@ def off_policy_correction(policy, psi_idx, obs, next_obs, goal, seq_obs, seq_act
     cands = torch.cat([goal[:, None], achieved[:, None], samples], 1)  # (B, C, d)
     C = cands.shape[1]
     target = psi0[:, None] + cands  # (B, C, d) absolute subgoals
+    if bounds is not None:
+        target = torch.maximum(torch.minimum(target, bounds[1]), bounds[0])
     rel = target[:, :, None] - seq_obs[:, None, :, psi_idx]  # (B, C, l, d)
     x = torch.cat([seq_obs[:, None].expand(B, C, l, n), rel], -1)  # (B, C, l, n + d)
     with torch.no_grad():
@@ -66,7 +78,7 @@ def off_policy_correction(policy, psi_idx, obs, next_obs, goal, seq_obs, seq_act
 
 class Tutor:
     def __init__(self, obs_dim: int, ctx_dim: int, psi_idx, subgoal_scale, l: int, ctrl_act_dim: int,
-                 cfg, seed: int = 0, device: str | torch.device = "cpu"):
+                 cfg, seed: int = 0, device: str | torch.device = "cpu", psi_box=None):
         self.obs_dim, self.ctx_dim, self.l, self.cfg = obs_dim, ctx_dim, l, cfg
         self.psi_idx = np.asarray(psi_idx)
         self.d = len(psi_idx)
@@ -77,6 +89,12 @@ class Tutor:
         self.correction, self.n_samples = cfg.correction, cfg.correction_samples
         self.relabel = float(cfg.relabel)
         self.relative = cfg.context == "relative"  # box contexts as (lower, upper) - psi(s)
+        if cfg.clip_subgoal and psi_box is None:
+            raise ValueError("tutor.clip_subgoal needs the psi box (psi_box=(low, high))")
+        # (low, high) the absolute subgoals are clipped to (`tutor.clip_subgoal`), else None
+        self.clip = None if not cfg.clip_subgoal else tuple(np.asarray(b, dtype=np.float64) for b in psi_box)
+        self._clip_t = None if self.clip is None else tuple(torch.as_tensor(b, dtype=torch.float32).to(dev)
+                                                             for b in self.clip)
         self.score_dtype = getattr(torch, cfg.correction_dtype)
         self.td3 = TD3(obs_dim + ctx_dim, self.d, scale, cfg, seed, dev)
         self.td3.buffer = ReplayBuffer(cfg.buffer_size, {
@@ -95,6 +113,12 @@ class Tutor:
     def act(self, obs, ctx, explore: bool) -> np.ndarray:
         """A relative subgoal (d,)."""
         return self.td3.act(self._fill(self._x, obs, ctx), self.cfg.expl_noise if explore else 0.0)
+
+    def subgoal(self, psi: np.ndarray, delta: np.ndarray) -> np.ndarray:
+        """The absolute subgoal the Controller is given for the offset `delta` chosen at psi: psi +
+        delta, clipped to the psi box where `clip_subgoal` is set (the offset stays the action)."""
+        g = psi + delta
+        return g if self.clip is None else np.minimum(np.maximum(g, self.clip[0]), self.clip[1])
 
     def observe(self, obs, ctx, subgoal, reward, next_obs, next_ctx, seq_obs, seq_act, done=False) -> None:
         self.td3.buffer.add(x=self._fill(self._x, obs, ctx), a=subgoal, r=np.array([reward], np.float32),
@@ -115,7 +139,8 @@ class Tutor:
                 b["a"].copy_(off_policy_correction(
                     self._scorer(controller), self._psi_idx, b["x"][:, : self.obs_dim],
                     b["x2"][:, : self.obs_dim], b["a"], b["seq_obs"].view(B, self.l, self.obs_dim),
-                    b["seq_act"].view(B, self.l, self.ctrl_act_dim), self.scale, self.n_samples, self.gen))
+                    b["seq_act"].view(B, self.l, self.ctrl_act_dim), self.scale, self.n_samples, self.gen,
+                    self._clip_t))
             if self.relabel > 0 and contexts is not None and len(contexts):
                 self._relabel(b, torch.as_tensor(contexts, dtype=torch.float32))
             self.td3.update(b)

@@ -81,7 +81,7 @@ class HierarchicalAgent:
         if self.use_tutor:
             ctx = 2 * self.d if self.tutor_context == "box" else self.spec.goal_dim
             self.tutor = Tutor(self.obs_dim, ctx, self.psi_idx, self.spec.subgoal_scale, self.l, self.act_dim,
-                               cfg.tutor, seed=seed, device=self.device)
+                               cfg.tutor, seed=seed, device=self.device, psi_box=(self.spec.low, self.spec.high))
         self.total_steps = 0
         self.timers = {"commander": 0.0, "refine": 0.0, "forward_model": 0.0}
         self.refinements = 0
@@ -93,6 +93,7 @@ class HierarchicalAgent:
         self.t = 0
         self.goal_sequence: list[int] = []   # the Commander's targets, one per decision
         self.start_sequence: list[int] = []  # the box holding psi(s) at each decision
+        self.failed: dict[int, set[int]] = {}  # box -> the targets chosen there whose windows ended there
         self.edges: list[tuple[int, int]] = []
         self.cmd = None     # pending Commander decision
         self.tut = None     # pending Tutor decision
@@ -121,18 +122,22 @@ class HierarchicalAgent:
             delta = self.tutor.act(obs, ctx, explore)
             self.tut = {"obs": obs.copy(), "ctx": ctx, "delta": delta, "seq_obs": np.zeros((self.l, self.obs_dim)),
                         "seq_act": np.zeros((self.l, self.act_dim)), "n": 0, "rext": 0.0}
-            self.subgoal = psi + delta
+            self.subgoal = self.tutor.subgoal(psi, delta)
         if explore and self.total_steps < self.cfg.run.start_steps:
             return self.rng.uniform(self.act_space.low, self.act_space.high)
         return self.controller.act(obs, self.subgoal, explore)
 
     def _decide(self, obs, psi, explore: bool) -> None:
         t0 = time.perf_counter()
+        last = self.cmd
         self._close_commander(obs)
         p = self.partition
         start, gbox = p.lookup(psi), self._goal_box()
+        if last is not None and last["start"] == start and last["target"] != start:
+            self.failed.setdefault(start, set()).add(last["target"])
         target = self.commander.select(start, gbox, explore, tiebreak=p.distance_to(self.task_goal),
-                                       left=self._left(start), forward=self._forward_reach(psi, gbox, explore))
+                                       left=self._left(start), forward=self._forward_reach(psi, gbox, explore),
+                                       failed=sorted(self.failed.get(start, ())))
         lo, hi = self._target_box(target, gbox)
         self.cmd = {"start": start, "gbox": gbox, "target": target, "lo": lo, "hi": hi, "psi": psi.copy(),
                     "best": -np.inf, "n": 0}

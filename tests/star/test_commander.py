@@ -179,6 +179,58 @@ def test_revisit_back_rules_out_only_the_box_left_last():
     assert list(avoid.candidates(1, goal_box=3, left=[0, 2])) == [3]
 
 
+def test_retry_avoid_passes_over_a_target_that_failed_from_this_box():
+    # From box 1 the best value is box 0, tried from box 1 in this episode with the window ending
+    # in box 1 again: "allow" (paper) chooses it again, "avoid" the next best, box 2. The goal's
+    # box is never passed over, and the choice is never emptied; "avoid_eval" acts in evaluation.
+    for retry, want in (("allow", 0), ("avoid", 2)):
+        c = Commander(4, CommanderConfig(goal_conditioned=False, retry=retry, revisit="allow"))
+        c.q[1, 0] = [-1.0, -9.0, -2.0, -5.0]
+        assert c.greedy(1, goal_box=3, failed=[0]) == want
+    c = Commander(4, CommanderConfig(goal_conditioned=False, retry="avoid", revisit="allow"))
+    assert list(c.candidates(1, goal_box=3, failed=[0, 3])) == [2, 3]
+    assert list(c.candidates(1, goal_box=3, failed=[0, 2])) == [3]
+    assert list(Commander(2, CommanderConfig(retry="avoid")).candidates(0, goal_box=0, failed=[1])) == [0]
+    assert list(Commander(3, CommanderConfig(retry="avoid")).candidates(0, goal_box=2, failed=[1, 2])) == [2]
+    ev = Commander(4, CommanderConfig(goal_conditioned=False, retry="avoid_eval", revisit="allow"))
+    ev.q[1, 0] = [-1.0, -9.0, -2.0, -5.0]
+    assert ev.greedy(1, goal_box=3, failed=[0]) == 0
+    assert ev.greedy(1, goal_box=3, failed=[0], evaluating=True) == 2
+
+
+def test_the_agent_records_targets_whose_windows_ended_where_they_began():
+    import gymnasium as gym
+
+    import envs  # noqa: F401
+    from star.algos import make_agent
+    from star.config import Config
+
+    for retry, again in (("allow", True), ("avoid", False)):
+        cfg = Config.for_env("PointFall-v0", "star").override({"commander.retry": retry})
+        env = gym.make("PointFall-v0", goal_mode="eval")
+        agent = make_agent("star", cfg, env)
+        obs, info = env.reset(seed=0)
+        agent.reset(obs, info)
+        start, gbox = agent.partition.lookup(obs[agent.psi_idx]), agent._goal_box()
+        # The box under the start platform: no state reaches it (z < 3 with y < 12).
+        under = int(agent.partition.lookup(np.array([obs[0], obs[1], 1.5])))
+        assert under not in (start, gbox)
+        agent.commander.q[start, :, under] = 10.0  # the greedy choice goes there
+        still = obs.copy()
+        still[3:5] = 0.0  # at rest: a window of zero actions ends where it began
+        agent.act(obs, explore=False)
+        assert agent.cmd["target"] == under and agent.failed == {}
+        for _ in range(agent.k - 1):
+            agent.observe(still, np.zeros(2), 0.0, still, info, learn=False)
+            agent.act(still, explore=False)
+        agent.observe(still, np.zeros(2), 0.0, still, info, learn=False)
+        agent.act(still, explore=False)  # the next decision, from the same box
+        assert agent.failed == {start: {under}}
+        assert (agent.cmd["target"] == under) == again
+        agent.reset(obs, info)
+        assert agent.failed == {}
+
+
 def test_the_agent_hands_the_commander_the_boxes_its_episode_left():
     import gymnasium as gym
 
