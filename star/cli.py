@@ -10,6 +10,7 @@ SIGTERM: the lock is released, the last checkpoint kept).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import threading
@@ -44,6 +45,12 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("run")
     e.add_argument("--episodes", type=int, default=10)
     e.add_argument("--device", default="cpu", help="cpu (default, whatever device trained the run), cuda or cuda:N")
+    e.add_argument("--rule", action="append", default=[], metavar="KEY=VALUE",
+                   help="evaluate under another Commander decision rule (what run.eval_variants may set), "
+                        "e.g. commander.retry=avoid; repeatable")
+    e.add_argument("--trace", action="store_true",
+                   help="also print the first episode, one line per Tutor (or Commander) decision: "
+                        "psi, the box it is in, the target and the subgoal")
     pl = sub.add_parser("plot", help="learning curves over seeds, and Figure 3 (partition and visits)")
     pl.add_argument("runs", nargs="+")
     pl.add_argument("--out", default=None, help="output folder (default: the first run)")
@@ -236,7 +243,8 @@ def cmd_eval(a) -> int:
     import envs  # noqa: F401
     from .algos import make_agent
     from .run import RunDir, RunDirError
-    from .train import evaluate, load_agent, read_checkpoint
+    from .config import parse_assignments
+    from .train import evaluate, load_agent, read_checkpoint, trace_episode
     if a.episodes < 1:
         raise _Fail(f"--episodes: expected a whole number >= 1, got {a.episodes}", 2)
     device = _flag("--device", "run.device", a.device)
@@ -251,10 +259,49 @@ def cmd_eval(a) -> int:
         load_agent(run, agent, state)
     except RunDirError as e:
         raise _Fail(str(e), 3) from None
-    succ, dist, _ = evaluate(agent, env, a.episodes, seed=20_000 + cfg.run.seed)
+    rules = _rules(a.rule, cfg, agent)
+    with agent.decision_rules(rules) if rules is not None else contextlib.nullcontext():
+        if a.trace:
+            rows, last = trace_episode(agent, env, seed=20_000 + cfg.run.seed)
+            _print_trace(rows, last)
+        succ, dist, _ = evaluate(agent, env, a.episodes, seed=20_000 + cfg.run.seed)
     print(json.dumps({"run": str(run.path), "env": cfg.run.env_id, "algo": cfg.run.algo, "step": state["step"],
-                      "episodes": a.episodes, "success": succ, "mean_final_distance": round(dist, 3)}))
+                      "episodes": a.episodes, "success": succ, "mean_final_distance": round(dist, 3),
+                      **({"rules": parse_assignments(a.rule)} if a.rule else {})}))
     return 0
+
+
+def _rules(assignments: list[str], cfg, agent):
+    """The config to act under for `star eval --rule KEY=VALUE ...` (Commander decision rules
+    only, config.EVAL_VARIANT_KEYS), or None without any."""
+    from .config import EVAL_VARIANT_KEYS, ConfigError, parse_assignments
+    if not assignments:
+        return None
+    try:
+        over = parse_assignments(assignments)
+        bad = [k for k in over if k not in EVAL_VARIANT_KEYS]
+        if bad:
+            raise ConfigError(f"{bad[0]!r} is not a Commander decision rule; --rule takes {', '.join(EVAL_VARIANT_KEYS)}")
+        if not getattr(agent, "use_commander", False):
+            raise ConfigError(f"{cfg.run.algo} has no Commander to apply a decision rule to")
+        return cfg.override(over)
+    except ConfigError as e:
+        raise _Fail(f"--rule: {e}", 2) from None
+
+
+def _print_trace(rows: list[dict], last: dict) -> None:
+    """The traced episode as aligned text: step, psi, start box -> target [lower, upper], subgoal."""
+    def vec(v):
+        return "(" + ", ".join(f"{x:.2f}" for x in v) + ")"
+    for r in rows:
+        line = f"{r['step']:>5}  psi {vec(r['psi'])}"
+        if "target" in r:
+            line += f"  G_{r['start']} -> G_{r['target']} [{vec(r['lower'])}, {vec(r['upper'])}]"
+        if "subgoal" in r:
+            line += f"  subgoal {vec(r['subgoal'])}"
+        print(line)
+    print(f"end of the traced episode: step {last['steps']}, success {last['success']}, "
+          f"distance {last['distance']:.2f}")
 
 
 def cmd_plot(a) -> int:

@@ -105,3 +105,31 @@ def test_a_late_collapse_is_the_last_fifth_below_the_middle_fifth():
     assert late_collapse([0, 0, 1, 1, 1, 1, 0, 0, 0, 0])
     assert not late_collapse([0, 0, 1, 1, 1, 1, 0, 0, 1, 1])
     assert not late_collapse([])
+
+
+def test_star_eval_traces_an_episode_and_evaluates_under_another_rule(tmp_path, capsys):
+    """`star eval RUN --trace --rule KEY=VALUE`: one line per Tutor window of the first episode,
+    whose Commander targets are the episode's goal sequence; the success printed is the
+    evaluation under the rule, equal to `evaluate` under `decision_rules` of that config."""
+    from star.cli import main
+    from star.train import evaluate, trace_episode
+
+    tr = Trainer(_cfg(steps=600), tmp_path / "run", progress=False, tensorboard=False).learn()
+    agent, env = tr.agent, tr.eval_env
+    rows, last = trace_episode(agent, env, seed=123)
+    assert len(rows) == last["steps"] // agent.l and [r["step"] for r in rows[:3]] == [0, agent.l, 2 * agent.l]
+    assert [r["target"] for r in rows[:: agent.k // agent.l]] == agent.goal_sequence
+    assert all(len(r["psi"]) == len(r["subgoal"]) == agent.d for r in rows)
+    assert main(["eval", str(tmp_path / "run"), "--episodes", "2", "--trace", "--rule", "commander.retry=avoid"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert len(out) == len(rows) + 2 and out[0].startswith("    0  psi (") and " -> G_" in out[0]
+    assert out[-2].startswith("end of the traced episode: step 500")
+    got = json.loads(out[-1])
+    with agent.decision_rules(tr.cfg.override({"commander.retry": "avoid"})):
+        want, dist, _ = evaluate(agent, env, 2, seed=20_000 + tr.cfg.run.seed)
+    assert got["success"] == want and got["mean_final_distance"] == round(dist, 3)
+    assert got["rules"] == {"commander.retry": "avoid"}
+    for bad in ("tutor.lr=3", "commander.retry=sometimes", "retry"):
+        assert main(["eval", str(tmp_path / "run"), "--rule", bad]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("star eval: error: --rule:")
