@@ -32,7 +32,8 @@ Which targets it may choose from box G_i (`candidates`), in order:
   made; the goal's box excepted): the greedy policy is deterministic, so from a box it stays in it
   would choose the same target again for the rest of the episode (PointFall-v0: a box under the
   start platform that no state reaches, targeted from the platform above it for 470 steps).
-Each of `in_goal_box`, `revisit`, `retry` and `untried` also takes "X_eval" ("stay_eval", "back_eval", ...):
+Each of `in_goal_box`, `revisit`, `retry`, `untried` and `unoccupied_targets` also takes "X_eval"
+("stay_eval", "back_eval", "skip_eval", ...):
 the rule X in evaluation only, the paper's in training (`Commander.rule`), so that a rule for the
 greedy policy one evaluates leaves what is learned as without it.
 With `untried="skip"` (ours), the greedy choice passes over targets whose entry was never updated
@@ -75,7 +76,8 @@ __all__ = ["Commander", "PastDecisions", "REACH", "NO_REACH", "UNKNOWN"]
 
 # The training value of a decision rule set to "X_eval" (Commander.rule): the paper's rule (not the
 # field's default, which for `revisit` is itself "avoid_eval").
-_PAPER = {"in_goal_box": "choose", "revisit": "allow", "retry": "allow", "untried": "value", "reach_check": "none"}
+_PAPER = {"in_goal_box": "choose", "revisit": "allow", "retry": "allow", "untried": "value", "reach_check": "none",
+          "unoccupied_targets": "allow"}
 
 CODE_FILL = -1000.0  # the reference code's value for new Q entries
 REACH, NO_REACH, UNKNOWN = 1, -1, 0
@@ -107,7 +109,7 @@ class Commander:
 
     # ----------------------------------------------------------------------------- choosing
     def rule(self, name: str, evaluating: bool = False) -> str:
-        """The value of decision rule `name` ("in_goal_box", "revisit", "untried") as it acts now: a
+        """The value of decision rule `name` (a key of `_PAPER`: "in_goal_box", "revisit", ...) as it acts now: a
         value "X_eval" is "X" in evaluation (`evaluating`) and the paper's rule (`_PAPER`) in
         training, where it leaves the bootstrap, exploration and greedy choices alone."""
         value = getattr(self.cfg, name)
@@ -128,7 +130,7 @@ class Commander:
         ok = np.ones(self.n, bool)
         if self.cfg.self_target == "goal_box" and start != goal_box and self.n > 1:
             ok[start] = False
-        if self.cfg.unoccupied_targets == "skip":
+        if self.rule("unoccupied_targets", evaluating) == "skip":
             seen = self.occupied > 0
             seen[goal_box] = True
             if (ok & seen).any():

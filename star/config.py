@@ -96,7 +96,8 @@ class CommanderConfig:
     restrict_greedy: bool = True      # greedy choices too: "the Q-values are computed only on goals G_j that
                                       # G_i is known to reach" (paper App. C.1)
     avoid_no_reach: bool = True       # with no box known reachable, skip those found unreachable (ours)
-    unoccupied_targets: str = "allow"  # "skip": never target a box no decision began or ended in (ours)
+    unoccupied_targets: str = "allow"  # "skip": never target a box no decision began or ended in (ours) |
+                                      # "skip_eval": so in evaluation only | "allow": any box (paper)
     revisit: str = "avoid_eval"       # "avoid": never target a box this episode's trajectory already left
                                       # (the goal's box excepted; Definition 3's condition 2; ours) | "back":
                                       # never the box it left last | "avoid_eval" (default), "back_eval": so
@@ -374,7 +375,7 @@ RULES: dict[type, dict[str, Rule]] = {
         "k": COUNT, "lr": SOFT, "gamma": DISCOUNT, "epsilon_start": PROB, "epsilon_min": PROB,
         "epsilon_decay": SOFT, "epsilon_schedule": OneOf(("multiplicative", "linear")),
         "reward": OneOf(("paper", "code")), "goal_conditioned": FLAG, "transfer": OneOf(("paper", "code")),
-        "step_size": OneOf(("constant", "visits")), "unoccupied_targets": OneOf(("allow", "skip")),
+        "step_size": OneOf(("constant", "visits")), "unoccupied_targets": OneOf(("allow", "skip", "skip_eval")),
         "revisit": OneOf(("allow", "avoid", "back", "avoid_eval", "back_eval")),
         "retry": OneOf(("allow", "avoid", "avoid_eval")),
         "in_goal_box": OneOf(("choose", "stay", "stay_eval")),

@@ -154,6 +154,11 @@ def test_unoccupied_targets_skip_boxes_no_decision_began_or_ended_in():
     skip.on_split(1, [1, 4], target=0, verdicts=["reach", "unknown"])
     assert skip.occupied[4] == skip.occupied[1] > 0
     assert list(Commander(3, CommanderConfig(unoccupied_targets="skip")).candidates(0, 2)) == [2]
+    # "skip_eval": so in evaluation only; training's choices are the paper's.
+    ev = Commander(4, CommanderConfig(goal_conditioned=False, unoccupied_targets="skip_eval"))
+    ev.update(0, 0, 1, reward=-1.0, next_start=1, done=False)
+    assert list(ev.candidates(0, goal_box=3)) == [1, 2, 3]
+    assert list(ev.candidates(0, goal_box=3, evaluating=True)) == [1, 3]
 
 
 def test_revisit_avoid_breaks_a_greedy_two_cycle():
