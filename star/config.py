@@ -96,15 +96,15 @@ class CommanderConfig:
     restrict_greedy: bool = True      # greedy choices too: "the Q-values are computed only on goals G_j that
                                       # G_i is known to reach" (paper App. C.1)
     avoid_no_reach: bool = True       # with no box known reachable, skip those found unreachable (ours)
-    unoccupied_targets: str = "allow"  # "skip": never target a box no decision began or ended in (ours) |
-                                      # "skip_eval": so in evaluation only | "allow": any box (paper)
+    unoccupied_targets: str = "skip_eval"  # "skip": never target a box no decision began or ended in (ours) |
+                                      # "skip_eval" (default): so in evaluation only | "allow": any box (paper)
     revisit: str = "avoid_eval"       # "avoid": never target a box this episode's trajectory already left
                                       # (the goal's box excepted; Definition 3's condition 2; ours) | "back":
                                       # never the box it left last | "avoid_eval" (default), "back_eval": so
                                       # in evaluation only | "allow": any box (paper)
-    retry: str = "allow"              # "avoid": never target again from a box a target whose window, begun
+    retry: str = "avoid_eval"         # "avoid": never target again from a box a target whose window, begun
                                       # there this episode, ended there (the goal's box excepted; ours) |
-                                      # "avoid_eval": so in evaluation only | "allow": any (paper)
+                                      # "avoid_eval" (default): so in evaluation only | "allow": any (paper)
     self_target: str = "goal_box"     # "goal_box": target the box it is in only when that holds g* (code)
                                       # | "always": any box, its own included
     in_goal_box: str = "choose"       # from the goal's box: "choose" any target (paper) | "stay": the goal's
@@ -708,9 +708,9 @@ SOURCES: dict[str, str] = {
     **{f"{lvl}.critic_weight_decay": "TD3 paper (code: 1e-4)" for lvl in ("controller", "tutor")},
     "run.l": T1, "commander.k": "paper App. C.1", "commander.lr": "paper App. C.1",
     "commander.step_size": "paper App. C.1 (constant lr; \"visits\" is ours)",
-    "commander.unoccupied_targets": "paper (any box; \"skip\" is ours)",
+    "commander.unoccupied_targets": "ours (skip_eval: in evaluation no box no training decision began or ended in; training as the paper's \"allow\")",
     "commander.revisit": "ours (avoid_eval: in evaluation never a box the episode has left; training as the paper's \"allow\")",
-    "commander.retry": "paper (\"allow\": a target may be chosen again after a window that stayed in its box; \"avoid\" is ours)",
+    "commander.retry": "ours (avoid_eval: in evaluation no target again from a box whose window toward it ended there; training as the paper's \"allow\")",
     "commander.in_goal_box": "paper (any target; \"stay\" is ours)",
     "commander.untried": "paper (Q-learning's argmax; \"skip\" and \"skip_eval\" are ours)",
     "commander.reach_check": "paper (no check; \"forward\" and \"forward_eval\" are ours)",

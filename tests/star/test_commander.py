@@ -3,7 +3,17 @@ import numpy as np
 import pytest
 
 from star.commander import NO_REACH, REACH, UNKNOWN, Commander
-from star.config import CommanderConfig
+from star.config import CommanderConfig as _CommanderConfig
+
+# These tests isolate one decision rule at a time on tables no decision has filled; the default
+# occupancy rule ("skip_eval": in evaluation no box no training decision began or ended in) would
+# leave only the goal's box, so they run with "allow", and it is tested on its own.
+ISOLATED = {"commander.unoccupied_targets": "allow"}
+
+
+def CommanderConfig(**kw):
+    kw.setdefault("unoccupied_targets", "allow")
+    return _CommanderConfig(**kw)
 
 
 def _filled(cfg, n=3, seed=0):
@@ -211,7 +221,7 @@ def test_the_agent_records_targets_whose_windows_ended_where_they_began():
     from star.config import Config
 
     for retry, again in (("allow", True), ("avoid", False)):
-        cfg = Config.for_env("PointFall-v0", "star").override({"commander.retry": retry})
+        cfg = Config.for_env("PointFall-v0", "star").override({"commander.retry": retry, **ISOLATED})
         env = gym.make("PointFall-v0", goal_mode="eval")
         agent = make_agent("star", cfg, env)
         obs, info = env.reset(seed=0)
@@ -244,7 +254,7 @@ def test_the_agent_hands_the_commander_the_boxes_its_episode_left():
     from star.config import Config
 
     for revisit, back_again in (("allow", True), ("avoid", False)):
-        cfg = Config.for_env("PointMaze-v0", "star").override({"commander.revisit": revisit})
+        cfg = Config.for_env("PointMaze-v0", "star").override({"commander.revisit": revisit, **ISOLATED})
         env = gym.make("PointMaze-v0", goal_mode="eval")
         agent = make_agent("star", cfg, env)
         obs, info = env.reset(seed=0)
@@ -355,7 +365,7 @@ def test_replay_updates_the_table_from_past_decisions(tmp_path):
     small = {"controller.hidden": (32, 32), "tutor.hidden": (32, 32), "controller.batch_size": 64,
              "tutor.batch_size": 32, "run.eval_every": 500, "run.eval_episodes": 1, "run.start_steps": 300,
              "run.checkpoint_every": 500, "commander.replay": 8}
-    cfg = lambda steps, **kw: Config.for_env("PointMaze-v0", "star").override({**small, "run.steps": steps, **kw})
+    cfg = lambda steps, **kw: Config.for_env("PointMaze-v0", "star").override({**small, "run.steps": steps, **ISOLATED, **kw})
     plain = Trainer(cfg(900, **{"commander.replay": 0}), tmp_path / "plain", progress=False, tensorboard=False).learn()
     full = Trainer(cfg(900), tmp_path / "full", progress=False, tensorboard=False).learn()
     online = plain.agent.commander.updates.sum()
@@ -397,7 +407,7 @@ def test_the_agent_checks_targets_with_its_forward_model():
     from star.config import Config
 
     for mode in ("none", "forward"):
-        cfg = Config.for_env("PointMaze-v0", "star").override({"commander.reach_check": mode})
+        cfg = Config.for_env("PointMaze-v0", "star").override({"commander.reach_check": mode, **ISOLATED})
         env = gym.make("PointMaze-v0", goal_mode="eval")
         agent = make_agent("star", cfg, env)
         obs, info = env.reset(seed=0)
@@ -482,7 +492,7 @@ def test_the_default_revisit_rule_avoids_in_evaluation_and_trains_as_the_papers(
     from star.train import Trainer
     from test_train import _cfg
 
-    assert CommanderConfig().revisit == "avoid_eval"
+    assert _CommanderConfig().revisit == "avoid_eval"
     c = Commander(4, CommanderConfig(goal_conditioned=False))
     assert c.rule("revisit") == "allow" and c.rule("revisit", evaluating=True) == "avoid"
     paper = Trainer(_cfg(steps=1500, **{"commander.revisit": "allow", "run.eval_variants": "avoid: commander.revisit=avoid"}),
@@ -490,5 +500,27 @@ def test_the_default_revisit_rule_avoids_in_evaluation_and_trains_as_the_papers(
     default = Trainer(_cfg(steps=1500), tmp_path / "default", progress=False, tensorboard=False).learn()
     for a, b in zip(paper.rows, default.rows):
         assert (b["success"], b["eval_distance"]) == (a["success_avoid"], a["eval_distance_avoid"])
+        assert (b["ctrl_dist"], b["boxes"], b["epsilon"]) == (a["ctrl_dist"], a["boxes"], a["epsilon"])
+    np.testing.assert_array_equal(paper.agent.commander.q, default.agent.commander.q)
+
+
+def test_the_default_retry_and_occupancy_rules_act_in_evaluation_and_train_as_the_papers(tmp_path):
+    """commander.retry and commander.unoccupied_targets default to their "_eval" values: a default
+    run trains exactly as one with the paper's "allow" for both, and its evaluations are that
+    run's variant with both rules, evaluation for evaluation."""
+    from star.train import Trainer
+    from test_train import _cfg
+
+    assert (_CommanderConfig().retry, _CommanderConfig().unoccupied_targets) == ("avoid_eval", "skip_eval")
+    c = Commander(4, _CommanderConfig(goal_conditioned=False))
+    assert c.rule("retry") == "allow" and c.rule("retry", evaluating=True) == "avoid"
+    assert c.rule("unoccupied_targets") == "allow" and c.rule("unoccupied_targets", evaluating=True) == "skip"
+    both = "both: commander.retry=avoid, commander.unoccupied_targets=skip"
+    paper = Trainer(_cfg(steps=1500, **{"commander.retry": "allow", "commander.unoccupied_targets": "allow",
+                                        "run.eval_variants": both}),
+                    tmp_path / "paper", progress=False, tensorboard=False).learn()
+    default = Trainer(_cfg(steps=1500), tmp_path / "default", progress=False, tensorboard=False).learn()
+    for a, b in zip(paper.rows, default.rows):
+        assert (b["success"], b["eval_distance"]) == (a["success_both"], a["eval_distance_both"])
         assert (b["ctrl_dist"], b["boxes"], b["epsilon"]) == (a["ctrl_dist"], a["boxes"], a["epsilon"])
     np.testing.assert_array_equal(paper.agent.commander.q, default.agent.commander.q)
