@@ -213,20 +213,26 @@ def test_retry_avoid_passes_over_a_target_that_failed_from_this_box():
     assert ev.greedy(1, goal_box=3, failed=[0], evaluating=True) == 2
 
 
-def test_the_agent_records_targets_whose_windows_ended_where_they_began():
+def _agent_at_reset(env_id: str, **rules):
+    """A STAR agent for `env_id` with the Commander `rules` (commander.KEY=VALUE, on ISOLATED),
+    reset on the evaluation goal: (agent, obs, info, the box psi(s) is in, the goal's box)."""
     import gymnasium as gym
 
     import envs  # noqa: F401
     from star.algos import make_agent
     from star.config import Config
 
+    cfg = Config.for_env(env_id, "star").override({**{f"commander.{k}": v for k, v in rules.items()}, **ISOLATED})
+    env = gym.make(env_id, goal_mode="eval")
+    agent = make_agent("star", cfg, env)
+    obs, info = env.reset(seed=0)
+    agent.reset(obs, info)
+    return agent, obs, info, agent.partition.lookup(obs[agent.psi_idx]), agent._goal_box()
+
+
+def test_the_agent_records_targets_whose_windows_ended_where_they_began():
     for retry, again in (("allow", True), ("avoid", False)):
-        cfg = Config.for_env("PointFall-v0", "star").override({"commander.retry": retry, **ISOLATED})
-        env = gym.make("PointFall-v0", goal_mode="eval")
-        agent = make_agent("star", cfg, env)
-        obs, info = env.reset(seed=0)
-        agent.reset(obs, info)
-        start, gbox = agent.partition.lookup(obs[agent.psi_idx]), agent._goal_box()
+        agent, obs, info, start, gbox = _agent_at_reset("PointFall-v0", retry=retry)
         # The box under the start platform: no state reaches it (z < 3 with y < 12).
         under = int(agent.partition.lookup(np.array([obs[0], obs[1], 1.5])))
         assert under not in (start, gbox)
@@ -247,19 +253,8 @@ def test_the_agent_records_targets_whose_windows_ended_where_they_began():
 
 
 def test_the_agent_hands_the_commander_the_boxes_its_episode_left():
-    import gymnasium as gym
-
-    import envs  # noqa: F401
-    from star.algos import make_agent
-    from star.config import Config
-
     for revisit, back_again in (("allow", True), ("avoid", False)):
-        cfg = Config.for_env("PointMaze-v0", "star").override({"commander.revisit": revisit, **ISOLATED})
-        env = gym.make("PointMaze-v0", goal_mode="eval")
-        agent = make_agent("star", cfg, env)
-        obs, info = env.reset(seed=0)
-        agent.reset(obs, info)
-        start, gbox = agent.partition.lookup(obs[agent.psi_idx]), agent._goal_box()
+        agent, obs, info, start, gbox = _agent_at_reset("PointMaze-v0", revisit=revisit)
         other = next(b for b in range(len(agent.partition)) if b not in (start, gbox))
         agent.start_sequence = [other]                  # the episode began in `other` and left it
         agent.commander.q[start, :, other] = 10.0       # the greedy choice would go back there
