@@ -243,7 +243,6 @@ def cmd_eval(a) -> int:
     import envs  # noqa: F401
     from .algos import make_agent
     from .run import RunDir, RunDirError
-    from .config import parse_assignments
     from .train import evaluate, load_agent, read_checkpoint, trace_episode
     if a.episodes < 1:
         raise _Fail(f"--episodes: expected a whole number >= 1, got {a.episodes}", 2)
@@ -259,7 +258,7 @@ def cmd_eval(a) -> int:
         load_agent(run, agent, state)
     except RunDirError as e:
         raise _Fail(str(e), 3) from None
-    rules = _rules(a.rule, cfg, agent)
+    rules, over = _rules(a.rule, cfg, agent)
     with agent.decision_rules(rules) if rules is not None else contextlib.nullcontext():
         if a.trace:
             rows, last = trace_episode(agent, env, seed=20_000 + cfg.run.seed)
@@ -267,16 +266,16 @@ def cmd_eval(a) -> int:
         succ, dist, _ = evaluate(agent, env, a.episodes, seed=20_000 + cfg.run.seed)
     print(json.dumps({"run": str(run.path), "env": cfg.run.env_id, "algo": cfg.run.algo, "step": state["step"],
                       "episodes": a.episodes, "success": succ, "mean_final_distance": round(dist, 3),
-                      **({"rules": parse_assignments(a.rule)} if a.rule else {})}))
+                      **({"rules": over} if over else {})}))
     return 0
 
 
 def _rules(assignments: list[str], cfg, agent):
     """The config to act under for `star eval --rule KEY=VALUE ...` (Commander decision rules
-    only, config.EVAL_VARIANT_KEYS), or None without any."""
+    only, config.EVAL_VARIANT_KEYS), or None without any, and the rules as {key: value}."""
     from .config import EVAL_VARIANT_KEYS, ConfigError, parse_assignments
     if not assignments:
-        return None
+        return None, {}
     try:
         over = parse_assignments(assignments)
         bad = [k for k in over if k not in EVAL_VARIANT_KEYS]
@@ -284,7 +283,7 @@ def _rules(assignments: list[str], cfg, agent):
             raise ConfigError(f"{bad[0]!r} is not a Commander decision rule; --rule takes {', '.join(EVAL_VARIANT_KEYS)}")
         if not getattr(agent, "use_commander", False):
             raise ConfigError(f"{cfg.run.algo} has no Commander to apply a decision rule to")
-        return cfg.override(over)
+        return cfg.override(over), over
     except ConfigError as e:
         raise _Fail(f"--rule: {e}", 2) from None
 

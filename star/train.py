@@ -123,15 +123,7 @@ def evaluate(agent, env, episodes: int, seed: int, record: int = 0):
     was chosen ("starts"). Uses no RNG of the agent (no exploration)."""
     successes, seqs, dists = [], [], []
     for e in range(episodes):
-        obs, info = env.reset(seed=seed + e, options={"goal_mode": "eval"})
-        agent.reset(obs, info)
-        done = False
-        while not done:
-            a = agent.act(obs, explore=False)
-            nxt, r, term, trunc, info = env.step(a)
-            agent.observe(obs, a, r, nxt, info, learn=False)
-            obs, done = nxt, term or trunc
-        agent.end_episode(obs, learn=False)
+        obs, info = _eval_episode(agent, env, seed + e)
         successes.append(bool(info["success"]))
         dists.append(float(info["distance"]))
         if e < record:
@@ -144,6 +136,24 @@ def evaluate(agent, env, episodes: int, seed: int, record: int = 0):
     return float(np.mean(successes)), float(np.mean(dists)), seqs
 
 
+def _eval_episode(agent, env, seed: int, watch=None):
+    """One greedy episode on the evaluation goal, learning nothing; `watch(t, obs)` is called after
+    each action is chosen (t the agent's step before it). Returns the final obs and info."""
+    obs, info = env.reset(seed=seed, options={"goal_mode": "eval"})
+    agent.reset(obs, info)
+    done = False
+    while not done:
+        t = agent.t
+        a = agent.act(obs, explore=False)
+        if watch is not None:
+            watch(t, obs)
+        nxt, r, term, trunc, info = env.step(a)
+        agent.observe(obs, a, r, nxt, info, learn=False)
+        obs, done = nxt, term or trunc
+    agent.end_episode(obs, learn=False)
+    return obs, info
+
+
 def trace_episode(agent, env, seed: int) -> tuple[list[dict], dict]:
     """One evaluation episode (the first of `evaluate`'s with this `seed`), read at each decision
     of the highest level that acts on a schedule: per Tutor window (STAR, HIRO, HRAC), per
@@ -151,31 +161,26 @@ def trace_episode(agent, env, seed: int) -> tuple[list[dict], dict]:
     Commander's target with the box sent to the levels below ("start", "target", "lower",
     "upper"; absent without a Commander), and the Controller's subgoal. Returns (rows, the last
     info: success and distance). Like `evaluate`, uses no RNG of the agent."""
-    obs, info = env.reset(seed=seed, options={"goal_mode": "eval"})
-    agent.reset(obs, info)
     if getattr(agent, "use_tutor", False):
         period = agent.l
     elif getattr(agent, "use_commander", False):
         period = agent.k
     else:
         period = getattr(agent, "c", 1)  # LESSON's high level, whose subgoal is a latent point
-    rows, done = [], False
-    while not done:
-        t = agent.t
-        a = agent.act(obs, explore=False)
-        if t % period == 0:
-            psi = obs[agent.psi_idx] if hasattr(agent, "psi_idx") else obs
-            row = {"step": t, "psi": np.asarray(psi, float).tolist()}
-            if getattr(agent, "cmd", None) is not None:
-                row.update(start=int(agent.cmd["start"]), target=int(agent.cmd["target"]),
-                           lower=agent.cmd["lo"].tolist(), upper=agent.cmd["hi"].tolist())
-            if getattr(agent, "subgoal", None) is not None:
-                row["subgoal"] = np.asarray(agent.subgoal, float).tolist()
-            rows.append(row)
-        nxt, r, term, trunc, info = env.step(a)
-        agent.observe(obs, a, r, nxt, info, learn=False)
-        obs, done = nxt, term or trunc
-    agent.end_episode(obs, learn=False)
+    rows = []
+
+    def watch(t, obs):
+        if t % period:
+            return
+        row = {"step": t, "psi": np.asarray(obs[agent.psi_idx], float).tolist()}
+        if getattr(agent, "cmd", None) is not None:
+            row.update(start=int(agent.cmd["start"]), target=int(agent.cmd["target"]),
+                       lower=agent.cmd["lo"].tolist(), upper=agent.cmd["hi"].tolist())
+        if getattr(agent, "subgoal", None) is not None:
+            row["subgoal"] = np.asarray(agent.subgoal, float).tolist()
+        rows.append(row)
+
+    _, info = _eval_episode(agent, env, seed, watch)
     return rows, {"success": bool(info["success"]), "distance": float(info["distance"]), "steps": agent.t}
 
 
