@@ -77,7 +77,7 @@ __all__ = ["Commander", "PastDecisions", "REACH", "NO_REACH", "UNKNOWN"]
 # The training value of a decision rule set to "X_eval" (Commander.rule): the paper's rule (not the
 # field's default, which for `revisit` is itself "avoid_eval").
 _PAPER = {"in_goal_box": "choose", "revisit": "allow", "retry": "allow", "untried": "value", "reach_check": "none",
-          "unoccupied_targets": "allow"}
+          "unoccupied_targets": "allow", "last_leg": "tutor"}
 
 CODE_FILL = -1000.0  # the reference code's value for new Q entries
 REACH, NO_REACH, UNKNOWN = 1, -1, 0

@@ -118,6 +118,10 @@ class CommanderConfig:
                                       # evaluation only | "none": no such check (paper)
     goal_box_target: str = "goal"     # the goal's box as target: "goal": the Tutor (GARA's Controller) is
                                       # sent to g* +- 1 inside it (code) | "centre": its centre (paper Sec. 3.1)
+    last_leg: str = "tutor"           # the goal's box as target: "tutor": the Tutor picks the Controller's
+                                      # subgoal (paper) | "direct": g* itself (its offset the Tutor's action),
+                                      # where g* is within the Tutor's subgoal range of psi(s) (ours) |
+                                      # "direct_eval": so in evaluation only
     bonus: float = 10.0               # training's greedy choice maximises Q + bonus / sqrt(1 + n), n the entry's
                                       # updates (count-based optimism, ours; per-decision rewards are -1..-15
                                       # on the twins); 0: plain Q (paper); evaluation and the bootstrap read Q
@@ -384,7 +388,7 @@ RULES: dict[type, dict[str, Rule]] = {
         "replay": COUNT0, "replay_size": COUNT,
         "restrict_exploration": FLAG, "restrict_greedy": FLAG, "avoid_no_reach": FLAG,
         "self_target": OneOf(("goal_box", "always")), "goal_box_target": OneOf(("goal", "centre")),
-        "buffer_size": COUNT,
+        "last_leg": OneOf(("tutor", "direct", "direct_eval")), "buffer_size": COUNT,
         "initial_cuts": Matches(r"[^\n]*", "NAME=c0,c1,...; NAME=... (checked against the env's psi box)"),
     },
     ForwardModelConfig: {
@@ -478,12 +482,13 @@ def read_value(key: str, value: Any) -> Any:
 
 
 # What an evaluation variant (`run.eval_variants`) may set: the Commander's decision rules, which
-# change which target its greedy choice picks from what it has learned, and nothing it learns.
+# change which target its greedy choice picks from what it has learned (and, `last_leg`, where the
+# Controller is sent toward the goal's box), and nothing it learns.
 EVAL_VARIANT_KEYS = ("commander.in_goal_box", "commander.revisit", "commander.retry", "commander.untried",
                      "commander.reach_check",
                      "commander.restrict_greedy",
                      "commander.self_target", "commander.goal_box_target", "commander.unoccupied_targets",
-                     "commander.avoid_no_reach")
+                     "commander.avoid_no_reach", "commander.last_leg")
 _VARIANT_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
 
 
@@ -723,6 +728,7 @@ SOURCES: dict[str, str] = {
     "commander.transfer": "paper App. C.2", "commander.restrict_exploration": "paper App. C.1",
     "commander.restrict_greedy": "paper App. C.1", "commander.avoid_no_reach": "ours",
     "commander.self_target": "reference code", "commander.goal_box_target": "reference code (paper: centre)",
+    "commander.last_leg": "paper (the Tutor picks every subgoal; \"direct\" and \"direct_eval\" are ours)",
     "refine.split_mode": "paper Sec. 3.2 (reaching part and rest; merged as the code does)",
     "refine.min_support": "reference code", "refine.reanalyse": "reference code (each pair once)",
     "commander.buffer_size": "paper App. C.1",

@@ -119,7 +119,7 @@ class HierarchicalAgent:
             self._decide(obs, psi, explore)
         if self.use_tutor and self.t % self.l == 0:
             ctx = self._context(psi)
-            delta = self.tutor.act(obs, ctx, explore)
+            delta = self._last_leg(psi, self.tutor.act(obs, ctx, explore), explore)
             self.tut = {"obs": obs.copy(), "ctx": ctx, "delta": delta, "seq_obs": np.zeros((self.l, self.obs_dim)),
                         "seq_act": np.zeros((self.l, self.act_dim)), "n": 0, "rext": 0.0}
             self.subgoal = self.tutor.subgoal(psi, delta)
@@ -147,6 +147,23 @@ class HierarchicalAgent:
         if not self.use_tutor:
             self.subgoal = (lo + hi) / 2
         self.timers["commander"] += time.perf_counter() - t0
+
+    def _last_leg(self, psi, delta, explore: bool):
+        """The Tutor's offset `delta` at psi, or with `commander.last_leg` "direct" acting, toward
+        the goal's box, the offset to g* itself where g* is within the Tutor's subgoal range of psi
+        (the goal's coordinates; the others keep the Tutor's): the Controller is sent to the task
+        goal, and the Tutor's window stores that offset as its action."""
+        cmd = self.cmd
+        if cmd is None or cmd["target"] != cmd["gbox"] or \
+                self.commander.rule("last_leg", evaluating=not explore) != "direct":
+            return delta
+        gd = self.spec.goal_dim
+        off = self.task_goal - psi[:gd]
+        if np.any(np.abs(off) > self.spec.subgoal_scale[:gd]):
+            return delta
+        delta = np.array(delta, copy=True)
+        delta[:gd] = off
+        return delta
 
     def _forward_reach(self, psi, gbox: int, explore: bool):
         """(n,) bool: the boxes G_j that F_k predicts `psi` reaches in k steps when sent to G_j

@@ -519,3 +519,42 @@ def test_the_default_retry_and_occupancy_rules_act_in_evaluation_and_train_as_th
         assert (b["success"], b["eval_distance"]) == (a["success_both"], a["eval_distance_both"])
         assert (b["ctrl_dist"], b["boxes"], b["epsilon"]) == (a["ctrl_dist"], a["boxes"], a["epsilon"])
     np.testing.assert_array_equal(paper.agent.commander.q, default.agent.commander.q)
+
+
+def test_last_leg_direct_sends_the_controller_to_the_task_goal():
+    # Toward the goal's box, "direct" gives the Controller g* itself where g* is within the Tutor's
+    # subgoal range (10, 10, 0.5) of psi, and the Tutor's window keeps that offset as its action;
+    # "direct_eval" does so in evaluation only; "tutor" (paper) and every other case keep psi + the
+    # Tutor's offset.
+    for last_leg in ("tutor", "direct", "direct_eval"):
+        for explore in (False, True):
+            for xy, near in (((4.3, 27.5), True), ((4.3, 14.0), False)):
+                agent, obs, info, _, gbox = _agent_at_reset("PointFall-v0", last_leg=last_leg)
+                obs = obs.copy()
+                obs[:2] = xy
+                here = agent.partition.lookup(obs[agent.psi_idx])
+                agent.commander.q[here, :, gbox] = 10.0  # the greedy choice is the goal's box
+                agent.commander.epsilon = 0.0
+                agent.act(obs, explore=explore)
+                assert agent.cmd["target"] == gbox
+                psi, goal = obs[agent.psi_idx], agent.task_goal
+                direct = near and (last_leg == "direct" or (last_leg == "direct_eval" and not explore))
+                if direct:
+                    np.testing.assert_allclose(agent.subgoal, goal)
+                    np.testing.assert_allclose(agent.tut["delta"], goal - psi)
+                else:
+                    assert np.linalg.norm(agent.subgoal - goal) > 1e-3
+                    np.testing.assert_allclose(agent.subgoal, psi + agent.tut["delta"])
+                    if not explore:
+                        own = agent.tutor.act(obs, agent.tut["ctx"], False)
+                        np.testing.assert_allclose(agent.tut["delta"], own)
+
+
+def test_last_leg_leaves_other_targets_to_the_tutor():
+    agent, obs, info, start, gbox = _agent_at_reset("PointFall-v0", last_leg="direct")
+    other = next(b for b in range(len(agent.partition)) if b not in (start, gbox))
+    agent.commander.q[start, :, other] = 10.0
+    agent.act(obs, explore=False)
+    assert agent.cmd["target"] == other
+    own = agent.tutor.act(obs, agent.tut["ctx"], False)
+    np.testing.assert_allclose(agent.subgoal, obs[agent.psi_idx] + own)
