@@ -52,6 +52,11 @@ With `bonus=c > 0` (ours), training's greedy choice maximises Q + c / sqrt(1 + n
 Q-learning updates: values learned while the levels below could not yet reach a target, and
 rarely tried since, are tried again; evaluation and the bootstrap read Q alone.
 Greedy ties (siblings of a split share their column) go to the box nearest the task goal.
+With `last_leg="direct"` (ours; the agent applies it, `HierarchicalAgent._last_leg`), a decision
+toward the goal's box sends the Controller to g* itself wherever g* is within the Tutor's subgoal
+range of psi(s), instead of the Tutor's subgoal ("direct_eval": in evaluation only): on
+PointFall-v0 a Tutor that saw few windows toward the goal's box held the point 5.5 from g*
+against the top wall, oscillating across the success radius.
 
 With `replay=M` (ours), each decision is followed by M Q-learning updates on past decisions drawn
 at random (the agent keeps them as states, not box indices, so that they read the same in a

@@ -118,10 +118,10 @@ class CommanderConfig:
                                       # evaluation only | "none": no such check (paper)
     goal_box_target: str = "goal"     # the goal's box as target: "goal": the Tutor (GARA's Controller) is
                                       # sent to g* +- 1 inside it (code) | "centre": its centre (paper Sec. 3.1)
-    last_leg: str = "tutor"           # the goal's box as target: "tutor": the Tutor picks the Controller's
+    last_leg: str = "direct_eval"     # the goal's box as target: "tutor": the Tutor picks the Controller's
                                       # subgoal (paper) | "direct": g* itself (its offset the Tutor's action),
                                       # where g* is within the Tutor's subgoal range of psi(s) (ours) |
-                                      # "direct_eval": so in evaluation only
+                                      # "direct_eval" (default): so in evaluation only
     bonus: float = 10.0               # training's greedy choice maximises Q + bonus / sqrt(1 + n), n the entry's
                                       # updates (count-based optimism, ours; per-decision rewards are -1..-15
                                       # on the twins); 0: plain Q (paper); evaluation and the bootstrap read Q
@@ -728,7 +728,7 @@ SOURCES: dict[str, str] = {
     "commander.transfer": "paper App. C.2", "commander.restrict_exploration": "paper App. C.1",
     "commander.restrict_greedy": "paper App. C.1", "commander.avoid_no_reach": "ours",
     "commander.self_target": "reference code", "commander.goal_box_target": "reference code (paper: centre)",
-    "commander.last_leg": "paper (the Tutor picks every subgoal; \"direct\" and \"direct_eval\" are ours)",
+    "commander.last_leg": "ours (direct_eval: in evaluation the Controller is sent to g* itself toward the goal's box where g* is within the Tutor's range; training as the paper's \"tutor\")",
     "refine.split_mode": "paper Sec. 3.2 (reaching part and rest; merged as the code does)",
     "refine.min_support": "reference code", "refine.reanalyse": "reference code (each pair once)",
     "commander.buffer_size": "paper App. C.1",

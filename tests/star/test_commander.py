@@ -521,6 +521,25 @@ def test_the_default_retry_and_occupancy_rules_act_in_evaluation_and_train_as_th
     np.testing.assert_array_equal(paper.agent.commander.q, default.agent.commander.q)
 
 
+def test_the_default_last_leg_acts_in_evaluation_and_trains_as_the_papers(tmp_path):
+    """commander.last_leg defaults to "direct_eval": a default run trains exactly as one with the
+    paper's "tutor", and its evaluations are that run's `direct` variant, evaluation for evaluation."""
+    from star.train import Trainer
+    from test_train import _cfg
+
+    assert _CommanderConfig().last_leg == "direct_eval"
+    c = Commander(4, _CommanderConfig(goal_conditioned=False))
+    assert c.rule("last_leg") == "tutor" and c.rule("last_leg", evaluating=True) == "direct"
+    paper = Trainer(_cfg(steps=1500, **{"commander.last_leg": "tutor",
+                                        "run.eval_variants": "direct: commander.last_leg=direct"}),
+                    tmp_path / "paper", progress=False, tensorboard=False).learn()
+    default = Trainer(_cfg(steps=1500), tmp_path / "default", progress=False, tensorboard=False).learn()
+    for a, b in zip(paper.rows, default.rows):
+        assert (b["success"], b["eval_distance"]) == (a["success_direct"], a["eval_distance_direct"])
+        assert (b["ctrl_dist"], b["boxes"], b["epsilon"]) == (a["ctrl_dist"], a["boxes"], a["epsilon"])
+    np.testing.assert_array_equal(paper.agent.commander.q, default.agent.commander.q)
+
+
 def test_last_leg_direct_sends_the_controller_to_the_task_goal():
     # Toward the goal's box, "direct" gives the Controller g* itself where g* is within the Tutor's
     # subgoal range (10, 10, 0.5) of psi, and the Tutor's window keeps that offset as its action;
