@@ -54,6 +54,8 @@ def _parser() -> argparse.ArgumentParser:
     pl = sub.add_parser("plot", help="learning curves over seeds, and Figure 3 (partition and visits)")
     pl.add_argument("runs", nargs="+")
     pl.add_argument("--out", default=None, help="output folder (default: the first run)")
+    pl.add_argument("--variant", default=None, metavar="NAME",
+                    help="plot the success of evaluation variant NAME (run.eval_variants) instead of the run's own")
     d = sub.add_parser("demo", help=f"a short STAR run on PointMaze-v0 ({DEMO_STEPS} steps), then its plots")
     d.add_argument("--out", default="runs/demo")
     d.add_argument("--steps", default=str(DEMO_STEPS), help=f"env steps of the run (default {DEMO_STEPS})")
@@ -307,7 +309,7 @@ def cmd_plot(a) -> int:
     from .plot import plot_runs
     from .run import RunDirError
     try:
-        files = plot_runs(a.runs, a.out)
+        files = plot_runs(a.runs, a.out, variant=a.variant)
     except RunDirError as e:
         raise _Fail(str(e), 3) from None
     for f in files:

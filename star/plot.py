@@ -47,16 +47,31 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def learning_curves(runs: list[RunDir], out: Path, curves: tuple[str, ...] = tuple(c[0] for c in CURVES)) -> Path:
+def _variant_log(run: RunDir, log: list[dict], variant: str) -> list[dict]:
+    """`log` with its success and evaluation distance read from evaluation variant `variant`'s
+    columns (`run.eval_variants`); RunDirError naming the run's variants where it has none such."""
+    key = f"success_{variant}"
+    if not log or key not in log[0]:
+        have = sorted(k[len("success_"):] for k in (log[0] if log else ()) if k.startswith("success_"))
+        raise RunDirError(f"{run.path}: no evaluation variant {variant!r} in log.csv (its variants: "
+                          f"{', '.join(have) or 'none'})")
+    dist = f"eval_distance_{variant}"
+    return [{**r, "success": r[key], **({"eval_distance": r[dist]} if dist in r else {})} for r in log]
+
+
+def learning_curves(runs: list[RunDir], out: Path, curves: tuple[str, ...] = tuple(c[0] for c in CURVES),
+                    variant: str | None = None) -> Path:
     """Mean and spread (one standard deviation) over seeds, per env and algorithm, one column per
     env, one row per log.csv column of `curves`: by default the success on the evaluation goal,
     the Controller's distance to its subgoals (the low level's progress, visible long before
     success on the ant) and the partition size (refinement); `curves=("success",)` is the
-    layout of the paper's Figure 2. Written to out/learning_curves.png."""
+    layout of the paper's Figure 2. With `variant`, the success is that evaluation variant's
+    (`run.eval_variants`; every run must have it). Written to out/learning_curves.png."""
     groups = defaultdict(list)
     for r in runs:
         cfg = r.read_config()
-        groups[(cfg.run.env_id, cfg.run.algo)].append(r.read_log())
+        log = r.read_log()
+        groups[(cfg.run.env_id, cfg.run.algo)].append(_variant_log(r, log, variant) if variant else log)
     order = list(envs.ENV_IDS)  # the paper's order of the tasks (AntMaze, AntFall, AntMazeCam), then the twins
     envs_ = sorted({e for e, _ in groups}, key=lambda e: (order.index(e) if e in order else len(order), e))
     rows = [c for c in CURVES if c[0] in curves and
@@ -77,7 +92,7 @@ def learning_curves(runs: list[RunDir], out: Path, curves: tuple[str, ...] = tup
                 lo, hi = (np.clip(m - sd, 0, 1), np.clip(m + sd, 0, 1)) if rate else (m - sd, m + sd)
                 ax.plot(grid, m, label=f"{algo.upper()} (n={len(logs)})", color=color[algo])
                 ax.fill_between(grid, lo, hi, alpha=0.25, color=color[algo])
-            ax.set(ylabel=label)
+            ax.set(ylabel=label if not (rate and variant) else f"{label}\nvariant {variant}")
             if rate:
                 ax.set(ylim=(-0.02, 1.02), title=env)
             ax.xaxis.set_major_formatter(FuncFormatter(steps_label))
@@ -116,14 +131,14 @@ def figure3(run: RunDir, out: Path) -> Path | None:
     return _save(fig, out / f"figure3_{run.path.name}.png")
 
 
-def plot_runs(paths, out=None) -> list[Path]:
+def plot_runs(paths, out=None, variant: str | None = None) -> list[Path]:
     runs = [RunDir(p) for p in paths]
     for r in runs:
         if not (r / "log.csv").exists():
             raise RunDirError(f"{r.path}: no log.csv; is this a run directory with at least one evaluation?")
     out = Path(out) if out else runs[0].path
     out.mkdir(parents=True, exist_ok=True)
-    files = [learning_curves(runs, out)]
+    files = [learning_curves(runs, out, variant=variant)]
     for r in runs:
         f = figure3(r, out)
         if f:

@@ -39,3 +39,20 @@ def test_plot_writes_the_learning_curves_with_the_step_axis_in_units(tmp_path, c
     ax.figure.canvas.draw()
     ticks = [t.get_text() for t in ax.get_xticklabels() if t.get_text()]
     assert ticks and all(t[-1] in "kM0" and len(t) <= 5 for t in ticks), ticks
+
+
+def test_plot_draws_an_evaluation_variants_success_and_refuses_a_run_without_it(tmp_path, capsys, monkeypatch):
+    run = RunDir(_fake_run(tmp_path / "run", [5_000, 10_000, 15_000]))
+    log = run.read_log()
+    run.write_log([{**r, "success_direct": 1.0, "eval_distance_direct": 0.5} for r in log])
+    drawn = []
+    plot = plt.Axes.plot
+    monkeypatch.setattr(plt.Axes, "plot", lambda ax, x, y, *a, **k: (drawn.append((ax.get_ylabel(), list(y))),
+                                                                     plot(ax, x, y, *a, **k)))
+    assert main(["plot", str(run.path), "--out", str(tmp_path / "out"), "--variant", "direct"]) == 0
+    assert [1.0, 1.0, 1.0] in [y for _, y in drawn]      # the variant's success, not the run's 0, 1/3, 2/3
+    assert [0.0, 1 / 3, 2 / 3] not in [y for _, y in drawn]
+    other = _fake_run(tmp_path / "other", [5_000])
+    assert main(["plot", str(run.path), str(other), "--variant", "direct"]) == 3
+    err = capsys.readouterr().err
+    assert "no evaluation variant 'direct'" in err and "other" in err and "its variants: none" in err
