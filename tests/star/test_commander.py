@@ -481,63 +481,54 @@ def test_bonus_makes_training_retry_a_rarely_tried_target_and_leaves_evaluation_
         assert c.q[0, 0, 2] == pytest.approx(0.01 * 0.99 * -5.0)
 
 
-def test_the_default_revisit_rule_avoids_in_evaluation_and_trains_as_the_papers(tmp_path):
-    """commander.revisit defaults to "avoid_eval": a default run trains exactly as one with the
-    paper's "allow", and its evaluations are that run's `avoid` variant, evaluation for evaluation."""
+def _assert_default_run_trains_as_paper_and_evaluates_as_variant(tmp_path, paper: dict, variant: str):
+    """A default run (1,500 steps) trains exactly as one with the `paper` rules, and its
+    evaluations are that run's variant `variant` ("NAME: KEY=VALUE, ..."), evaluation for
+    evaluation; the Q-tables equal."""
     from star.train import Trainer
     from test_train import _cfg
 
+    name = variant.partition(":")[0]
+    ref = Trainer(_cfg(steps=1500, **paper, **{"run.eval_variants": variant}), tmp_path / "paper",
+                  progress=False, tensorboard=False).learn()
+    default = Trainer(_cfg(steps=1500), tmp_path / "default", progress=False, tensorboard=False).learn()
+    for a, b in zip(ref.rows, default.rows):
+        assert (b["success"], b["eval_distance"]) == (a[f"success_{name}"], a[f"eval_distance_{name}"])
+        assert (b["ctrl_dist"], b["boxes"], b["epsilon"]) == (a["ctrl_dist"], a["boxes"], a["epsilon"])
+    np.testing.assert_array_equal(ref.agent.commander.q, default.agent.commander.q)
+
+
+def test_the_default_revisit_rule_avoids_in_evaluation_and_trains_as_the_papers(tmp_path):
+    """commander.revisit defaults to "avoid_eval": a default run trains exactly as one with the
+    paper's "allow", and its evaluations are that run's `avoid` variant, evaluation for evaluation."""
     assert _CommanderConfig().revisit == "avoid_eval"
     c = Commander(4, CommanderConfig(goal_conditioned=False))
     assert c.rule("revisit") == "allow" and c.rule("revisit", evaluating=True) == "avoid"
-    paper = Trainer(_cfg(steps=1500, **{"commander.revisit": "allow", "run.eval_variants": "avoid: commander.revisit=avoid"}),
-                    tmp_path / "paper", progress=False, tensorboard=False).learn()
-    default = Trainer(_cfg(steps=1500), tmp_path / "default", progress=False, tensorboard=False).learn()
-    for a, b in zip(paper.rows, default.rows):
-        assert (b["success"], b["eval_distance"]) == (a["success_avoid"], a["eval_distance_avoid"])
-        assert (b["ctrl_dist"], b["boxes"], b["epsilon"]) == (a["ctrl_dist"], a["boxes"], a["epsilon"])
-    np.testing.assert_array_equal(paper.agent.commander.q, default.agent.commander.q)
+    _assert_default_run_trains_as_paper_and_evaluates_as_variant(
+        tmp_path, {"commander.revisit": "allow"}, "avoid: commander.revisit=avoid")
 
 
 def test_the_default_retry_and_occupancy_rules_act_in_evaluation_and_train_as_the_papers(tmp_path):
     """commander.retry and commander.unoccupied_targets default to their "_eval" values: a default
     run trains exactly as one with the paper's "allow" for both, and its evaluations are that
     run's variant with both rules, evaluation for evaluation."""
-    from star.train import Trainer
-    from test_train import _cfg
-
     assert (_CommanderConfig().retry, _CommanderConfig().unoccupied_targets) == ("avoid_eval", "skip_eval")
     c = Commander(4, _CommanderConfig(goal_conditioned=False))
     assert c.rule("retry") == "allow" and c.rule("retry", evaluating=True) == "avoid"
     assert c.rule("unoccupied_targets") == "allow" and c.rule("unoccupied_targets", evaluating=True) == "skip"
-    both = "both: commander.retry=avoid, commander.unoccupied_targets=skip"
-    paper = Trainer(_cfg(steps=1500, **{"commander.retry": "allow", "commander.unoccupied_targets": "allow",
-                                        "run.eval_variants": both}),
-                    tmp_path / "paper", progress=False, tensorboard=False).learn()
-    default = Trainer(_cfg(steps=1500), tmp_path / "default", progress=False, tensorboard=False).learn()
-    for a, b in zip(paper.rows, default.rows):
-        assert (b["success"], b["eval_distance"]) == (a["success_both"], a["eval_distance_both"])
-        assert (b["ctrl_dist"], b["boxes"], b["epsilon"]) == (a["ctrl_dist"], a["boxes"], a["epsilon"])
-    np.testing.assert_array_equal(paper.agent.commander.q, default.agent.commander.q)
+    _assert_default_run_trains_as_paper_and_evaluates_as_variant(
+        tmp_path, {"commander.retry": "allow", "commander.unoccupied_targets": "allow"},
+        "both: commander.retry=avoid, commander.unoccupied_targets=skip")
 
 
 def test_the_default_last_leg_acts_in_evaluation_and_trains_as_the_papers(tmp_path):
     """commander.last_leg defaults to "direct_eval": a default run trains exactly as one with the
     paper's "tutor", and its evaluations are that run's `direct` variant, evaluation for evaluation."""
-    from star.train import Trainer
-    from test_train import _cfg
-
     assert _CommanderConfig().last_leg == "direct_eval"
     c = Commander(4, _CommanderConfig(goal_conditioned=False))
     assert c.rule("last_leg") == "tutor" and c.rule("last_leg", evaluating=True) == "direct"
-    paper = Trainer(_cfg(steps=1500, **{"commander.last_leg": "tutor",
-                                        "run.eval_variants": "direct: commander.last_leg=direct"}),
-                    tmp_path / "paper", progress=False, tensorboard=False).learn()
-    default = Trainer(_cfg(steps=1500), tmp_path / "default", progress=False, tensorboard=False).learn()
-    for a, b in zip(paper.rows, default.rows):
-        assert (b["success"], b["eval_distance"]) == (a["success_direct"], a["eval_distance_direct"])
-        assert (b["ctrl_dist"], b["boxes"], b["epsilon"]) == (a["ctrl_dist"], a["boxes"], a["epsilon"])
-    np.testing.assert_array_equal(paper.agent.commander.q, default.agent.commander.q)
+    _assert_default_run_trains_as_paper_and_evaluates_as_variant(
+        tmp_path, {"commander.last_leg": "tutor"}, "direct: commander.last_leg=direct")
 
 
 def test_last_leg_direct_sends_the_controller_to_the_task_goal():
