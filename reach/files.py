@@ -2,7 +2,8 @@
 one in place (write a temporary file in the same folder, fsync, rename over the target). Reading
 files a user hands in: `read_maybe_gzipped` (a `.gz` file is read through gzip, as VNN-COMP
 publishes its benchmarks), `read_user_text` (a text file, every failure one clear error), `json_loads` (any nesting is bad input, never a crash) and
-`find_bool` (a boolean where a number belongs)."""
+`find_bool` (a boolean where a number belongs). And `stdout_closed`: what a command-line tool
+does when the reader of its output goes away (`... | head`)."""
 
 from __future__ import annotations
 
@@ -10,12 +11,29 @@ import gzip
 import io
 import json
 import os
+import sys
 import tempfile
 import zlib
 from pathlib import Path
 
 __all__ = ["atomic_write_bytes", "atomic_write_text", "read_maybe_gzipped", "read_user_text", "json_loads",
-           "find_bool"]
+           "find_bool", "stdout_closed", "EXIT_STDOUT_CLOSED"]
+
+EXIT_STDOUT_CLOSED = 141  # 128 + SIGPIPE, what a shell reports for a writer whose reader left
+
+
+def stdout_closed() -> int:
+    """After a BrokenPipeError on stdout (the reader left, e.g. `verify ... | head`): point the
+    stdout file descriptor at /dev/null, so that the interpreter's last flush cannot fail again,
+    and return the exit code to leave with (141), without a traceback: the reader has what it
+    wanted, and every file the command writes is written atomically or not at all."""
+    try:
+        fd = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(fd, sys.stdout.fileno())
+        os.close(fd)
+    except (OSError, ValueError, AttributeError):  # no real descriptor behind sys.stdout (a test's capture)
+        pass
+    return EXIT_STDOUT_CLOSED
 
 
 def _mode_for(path: Path) -> int:

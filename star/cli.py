@@ -370,8 +370,13 @@ def main(argv=None) -> int:
     main_thread = threading.current_thread() is threading.main_thread()
     before = signal.signal(signal.SIGTERM, _terminated) if main_thread else None
     try:
-        return {"train": cmd_train, "eval": cmd_eval, "plot": cmd_plot, "demo": cmd_demo, "sweep": cmd_sweep,
+        code = {"train": cmd_train, "eval": cmd_eval, "plot": cmd_plot, "demo": cmd_demo, "sweep": cmd_sweep,
                 "report": cmd_report}[a.cmd](a)
+        sys.stdout.flush()  # here, not at exit, so that a reader gone away is caught below
+        return code
+    except BrokenPipeError:
+        from reach.files import stdout_closed
+        return stdout_closed()
     except _Fail as e:
         print(f"star {a.cmd}: error: {e}", file=sys.stderr)
         return e.code

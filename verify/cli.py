@@ -718,7 +718,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return args.fn(args)
+        code = args.fn(args)
+        sys.stdout.flush()  # here, not at exit, so that a reader gone away is caught below
+        return code
+    except BrokenPipeError:
+        from reach.files import stdout_closed
+        return stdout_closed()
     except KeyboardInterrupt:
         print("verify: interrupted", file=sys.stderr)
         return 130

@@ -56,3 +56,20 @@ def test_plot_draws_an_evaluation_variants_success_and_refuses_a_run_without_it(
     assert main(["plot", str(run.path), str(other), "--variant", "direct"]) == 3
     err = capsys.readouterr().err
     assert "no evaluation variant 'direct'" in err and "other" in err and "its variants: none" in err
+
+
+def test_a_reader_that_goes_away_ends_the_command_quietly(tmp_path):
+    # `star plot ... | head`: the pipe's reader is gone before the paths are printed; the figures
+    # are written, and the command ends with 141 (128 + SIGPIPE) and no traceback.
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    run = _fake_run(tmp_path / "run", [5_000, 10_000])
+    p = subprocess.Popen([sys.executable, "-m", "star", "plot", str(run), "--out", str(tmp_path / "out")],
+                         cwd=Path(__file__).resolve().parents[2], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stdout.close()
+    err = p.communicate(timeout=120)[1].decode()
+    assert p.returncode == 141, err
+    assert "Traceback" not in err and "Exception ignored" not in err, err
+    assert (tmp_path / "out" / "learning_curves.png").stat().st_size > 1000

@@ -275,3 +275,20 @@ def test_a_bug_exits_4_with_its_traceback_never_1_which_reads_as_violated(monkey
     err = capsys.readouterr().err
     assert "Traceback" in err and "RuntimeError: planted bug" in err
     assert err.strip().splitlines()[-1].startswith("verify: internal error (RuntimeError): a bug in verify, not a verdict")
+
+
+def test_a_reader_that_goes_away_ends_the_command_quietly(run_dir):
+    # `verify bounds ... | head`: the reader is gone before the table is printed: exit 141
+    # (128 + SIGPIPE), no traceback, no "internal error".
+    import subprocess
+    import sys
+
+    from tests.verify.conftest import REPO
+
+    box = json.dumps([[0, 1], [0, 1], [1, 1], [0, 0], [2, 2], [1, 1]])
+    p = subprocess.Popen([sys.executable, "-m", "verify", "bounds", str(run_dir / "forward_model.pt"), "--box", box],
+                         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stdout.close()
+    err = p.communicate(timeout=120)[1].decode()
+    assert p.returncode == 141, err
+    assert "Traceback" not in err and "internal error" not in err and "Exception ignored" not in err, err
