@@ -48,15 +48,14 @@ def _save(fig, path: Path) -> Path:
 
 
 def _variant_log(run: RunDir, log: list[dict], variant: str) -> list[dict]:
-    """`log` with its success and evaluation distance read from evaluation variant `variant`'s
-    columns (`run.eval_variants`); RunDirError naming the run's variants where it has none such."""
+    """`log` with its success read from evaluation variant `variant`'s column (`run.eval_variants`;
+    the other curves are training's); RunDirError naming the run's variants where it has none such."""
     key = f"success_{variant}"
     if not log or key not in log[0]:
         have = sorted(k[len("success_"):] for k in (log[0] if log else ()) if k.startswith("success_"))
         raise RunDirError(f"{run.path}: no evaluation variant {variant!r} in log.csv (its variants: "
                           f"{', '.join(have) or 'none'})")
-    dist = f"eval_distance_{variant}"
-    return [{**r, "success": r[key], **({"eval_distance": r[dist]} if dist in r else {})} for r in log]
+    return [{**r, "success": r[key]} for r in log]
 
 
 def learning_curves(runs: list[RunDir], out: Path, curves: tuple[str, ...] = tuple(c[0] for c in CURVES),
