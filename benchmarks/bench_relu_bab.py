@@ -13,7 +13,8 @@ verify's time split between a proving and a falsifying run. Variants (keyword ar
 (warm_start=False), "no inherit" (inherit_bounds=False: children do not start from their
 parent's hidden-layer bounds) and "plain" (optimise=20, optimise_hidden=0, warm_start=False,
 inherit_bounds=False: the search as it was before c975c1d, except that its choices now run in
-float32). Domains: those ReLU splitting takes (reach.bab.RELU_DOMAINS; default deeppoly-native,
+float32), "deeppoly scores" (scores="deeppoly": BaBSR's scores from DeepPoly's chain alone, not
+combined with the optimised bound's). Domains: those ReLU splitting takes (reach.bab.RELU_DOMAINS; default deeppoly-native,
 verify's default: its split-constrained bounds and branching scores in the C++ kernel).
 Prints a table and writes JSON (default benchmarks/results/relu_bab.json) with the commit.
 """
@@ -42,7 +43,8 @@ from reach.vnnlib import read_vnnlib  # noqa: E402
 INSTANCES = [("256x4", "prop_8_0.03"), ("256x4", "prop_11_0.05"), ("256x4", "prop_6_0.05"), ("256x4", "prop_0_0.05")]
 VARIANTS = {"shipped": {}, "no hidden": {"optimise_hidden": 0}, "cold": {"warm_start": False},
             "no inherit": {"inherit_bounds": False},
-            "plain": {"optimise": 20, "optimise_hidden": 0, "warm_start": False, "inherit_bounds": False}}
+            "plain": {"optimise": 20, "optimise_hidden": 0, "warm_start": False, "inherit_bounds": False},
+            "deeppoly scores": {"scores": "deeppoly"}}
 
 
 def main(argv=None) -> int:
@@ -51,8 +53,8 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     ap.add_argument("--out", help="JSON (default benchmarks/results/relu_bab.json)")
     ap.add_argument("--variants", help=f"comma-separated subset of: {', '.join(VARIANTS)} (default: all)")
-    ap.add_argument("--instances", help="comma-separated MODEL/PROPERTY subset of: "
-                                        f"{', '.join(m + '/' + p for m, p in INSTANCES)} (default: all)")
+    ap.add_argument("--instances", help="comma-separated MODEL/PROPERTY, any of mnist_fc's (e.g. 256x6/prop_1_0.03; "
+                                        f"default: {', '.join(m + '/' + p for m, p in INSTANCES)})")
     ap.add_argument("--domains", default="deeppoly-native",
                     help=f"comma-separated subset of: {', '.join(RELU_DOMAINS)} (default deeppoly-native)")
     args = ap.parse_args(argv)
@@ -60,10 +62,9 @@ def main(argv=None) -> int:
     names = [m + "/" + p for m, p in INSTANCES]
     instances = names if args.instances is None else [i.strip() for i in args.instances.split(",")]
     domains = [d.strip() for d in args.domains.split(",")]
-    bad = ([v for v in variants if v not in VARIANTS] + [i for i in instances if i not in names]
-           + [d for d in domains if d not in RELU_DOMAINS])
+    bad = [v for v in variants if v not in VARIANTS] + [d for d in domains if d not in RELU_DOMAINS]
     if bad:
-        print(f"unknown variant, instance or domain: {', '.join(bad)}", file=sys.stderr)
+        print(f"unknown variant or domain: {', '.join(bad)}", file=sys.stderr)
         return 2
     if args.timeout <= 0 or args.threads < 1:
         print(f"--timeout must be > 0 and --threads >= 1, got {args.timeout} and {args.threads}", file=sys.stderr)
@@ -71,6 +72,12 @@ def main(argv=None) -> int:
     data = data_dir("mnist_fc")
     if not (data / "onnx").is_dir():
         print(f"mnist_fc: no {data / 'onnx'} (set VNNCOMP2022_DIR)", file=sys.stderr)
+        return 2
+    missing = [i for i in instances if i.count("/") != 1 or not (data / "onnx" / f"mnist-net_{i.split('/')[0]}.onnx.gz").is_file()
+               or not (data / "vnnlib" / f"{i.split('/')[1]}.vnnlib.gz").is_file()]
+    if missing:
+        print(f"no such mnist_fc instance (MODEL/PROPERTY, e.g. 256x4/prop_0_0.05) in {data}: {', '.join(missing)}",
+              file=sys.stderr)
         return 2
     torch.set_num_threads(args.threads)
     code_version, load0, rows = commit(), os.getloadavg(), []

@@ -82,7 +82,8 @@ def ascend_slopes(alpha: list, bound, iters: int, lr: float, deadline: float | N
                     a.copy_(clamp_slopes(a))
 
 
-def back(params, m: int, Lam, const, x_lo, x_hi, bounds, alpha, beta=None, signs=None, minimisers=False):
+def back(params, m: int, Lam, const, x_lo, x_hi, bounds, alpha, beta=None, signs=None, minimisers=False,
+         scores: list | None = None, row_weights=None):
     """CROWN back-substitution of the rows `Lam` (B, R, n) over layer m's input, plus `const`
     (B, R), through layers m-1 .. 0 over fixed pre-activation bounds: their lower bounds (B, R)
     over the input box, differentiable in the lower slopes `alpha[k]` ((B, n_k), shared by the
@@ -91,7 +92,10 @@ def back(params, m: int, Lam, const, x_lo, x_hi, bounds, alpha, beta=None, signs
     *chooses* alpha and beta; the bounds used are DeepPoly's, recomputed soundly with them.
     `minimisers=True` also returns where each row's final coefficients are positive, (B, R,
     n_in): the box vertex at the lower end there and the upper end elsewhere minimises the row's
-    linear bound (an attack candidate)."""
+    linear bound (an attack candidate). `scores`, a list, receives per ReLU layer i (from m-1
+    down) BaBSR's intercept score of its neurons, (B, n_i): what the upper lines' intercepts
+    cost the rows' lower bounds, sum_r w_r [-Lam_ri]_+ (-u_i l_i / (u_i - l_i)), with the rows
+    weighted by `row_weights` (B, R) (default 1)."""
     for i in range(m - 1, -1, -1):
         p = params[i]
         if p.relu:
@@ -103,6 +107,9 @@ def back(params, m: int, Lam, const, x_lo, x_hi, bounds, alpha, beta=None, signs
             a = alpha[i] if alpha[i].dim() == 3 else alpha[i].unsqueeze(1)
             sl = torch.where(unstable.unsqueeze(1), a, one.unsqueeze(1))
             neg = Lam.clamp(max=0)
+            if scores is not None:
+                cost = -neg if row_weights is None else -neg * row_weights.unsqueeze(-1)
+                scores.append((cost * tu.unsqueeze(1)).sum(dim=1))
             const = const + (neg * tu.unsqueeze(1)).sum(dim=-1)
             Lam = Lam.clamp(min=0) * sl + neg * su.unsqueeze(1)
             if beta is not None and beta[i] is not None:
@@ -116,8 +123,8 @@ def back(params, m: int, Lam, const, x_lo, x_hi, bounds, alpha, beta=None, signs
     return lower
 
 
-def output_lower(params, x_lo, x_hi, bounds, alpha, beta, signs, minimisers=False):
+def output_lower(params, x_lo, x_hi, bounds, alpha, beta, signs, minimisers=False, scores=None, row_weights=None):
     """Lower bounds (B, R) of the rows of the network's last layer (`back` from it)."""
     B = x_lo.shape[0]
     return back(params, len(params) - 1, params[-1].W.expand(B, -1, -1), params[-1].b.expand(B, -1), x_lo, x_hi,
-                 bounds, alpha, beta, signs, minimisers)
+                 bounds, alpha, beta, signs, minimisers, scores, row_weights)

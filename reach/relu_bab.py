@@ -36,10 +36,15 @@ DeepPoly, 204 after.)
 Branching: BaBSR's intercept score (Bunel et al., "Branch and bound for piecewise linear neural
 network verification", JMLR 2020): for an unstable neuron, the amount by which the intercept of
 its upper line, -u l / (u - l), lowers the back-substituted lower bounds of the property's rows,
-sum_r [lam_r]_+ (-u l / (u - l)) with lam_r the row's coefficient on the neuron's ReLU output
-(DeepPoly's `branching_scores`). BaBSR's second (bias) term is left out. Ties, and neurons whose
-intercept does not reach the property (score 0), fall back to the intercept itself, scaled
-down, so the widest relaxation among them is split.
+sum_r [lam_r]_+ (-u l / (u - l)) with lam_r the row's coefficient on the neuron's ReLU output.
+With `scores="combined"` (the default) it is the sum of two such scores: DeepPoly's chain over
+every row (`branching_scores`, its adaptive slopes) and the optimised bound's chain
+(`reach.crown.back`, the subdomain's chosen slopes and multipliers) over the rows that bound
+leaves unproved; `scores="deeppoly"` is the first alone (the search before 2026-12-24's
+session). BaBSR's second (bias) term is left out. Ties, and neurons whose intercept does not
+reach the property (score 0), fall back to the intercept itself, scaled down, so the widest
+relaxation among them is split. The choice of neuron never touches soundness: the two children
+of any split partition the subdomain's inputs.
 
 Memory: the frontier is a (N, H) int8 tensor of phases (H hidden neurons; 0 free, +1 active,
 -1 inactive), at most `max_frontier` rows; hitting that cap, like `max_leaves` (subdomains
@@ -63,7 +68,7 @@ from .domains.deeppoly import DeepPoly
 from .network import Affine, Network
 from .property import LinearProperty
 
-__all__ = ["check_relu", "per_layer", "relu_batch_size", "split_given", "tighten_hidden", "unstable_counts"]
+__all__ = ["SCORES", "check_relu", "per_layer", "relu_batch_size", "split_given", "tighten_hidden", "unstable_counts"]
 
 
 def hidden_widths(network: Network) -> list[int]:
@@ -220,8 +225,9 @@ def _optimised(dom: DeepPoly, spec: Network, input_box: Box, phases, res, prop, 
     finds: DeepPoly keeps only multipliers of allowed sign and clamps alpha to [0, 1].
     `init`: (alpha (B, H), beta (B, R, H)) to start from (the parent's, warm start), or None for
     DeepPoly's adaptive slopes and zero multipliers. Fewer steps once the perf_counter clock
-    passes `deadline`. Returns the bounds, the bound minimisers (attack candidates) and the final
-    (alpha, beta), float32, for the children."""
+    passes `deadline`. Returns the bounds, the bound minimisers (attack candidates), the final
+    (alpha, beta), float32, for the children, and BaBSR's intercept scores (B, H) of the
+    optimised chain over the rows it leaves below d (reach.crown.back's `scores`), float32."""
     B = phases.shape[0]
     params = spec.params(CHOICE)
     bounds = [(l.detach().to(CHOICE), u.detach().to(CHOICE)) for l, u in res.layer_bounds]
@@ -268,7 +274,10 @@ def _optimised(dom: DeepPoly, spec: Network, input_box: Box, phases, res, prop, 
                     a.clamp_(0, 1)
                     b.clamp_(min=0)
     with torch.no_grad():
-        _, positive = output_lower(params, x_lo, x_hi, bounds, alpha, beta, signs, minimisers=True)
+        est, positive = output_lower(params, x_lo, x_hi, bounds, alpha, beta, signs, minimisers=True)
+        per = []  # from the last ReLU layer down
+        output_lower(params, x_lo, x_hi, bounds, alpha, beta, signs, scores=per, row_weights=(est <= d).to(CHOICE))
+        scores = torch.cat(per[::-1], dim=1)
         candidates = torch.where(positive, input_box.lower.unsqueeze(0).unsqueeze(0),
                                  input_box.upper.unsqueeze(0).unsqueeze(0))  # vertices of the box as given
         lagrange = [None if b is None else (b * s.unsqueeze(1)).double() for b, s in zip(beta, signs)]
@@ -281,7 +290,7 @@ def _optimised(dom: DeepPoly, spec: Network, input_box: Box, phases, res, prop, 
     # two sound enclosures of the subdomain's pre-activations that cross mean it is empty: proved
     # (said explicitly: DeepPoly's bounds past the crossing are placeholders)
     lower = torch.where(out.extra["infeasible"].unsqueeze(1), math.inf, out.output.lower)
-    return lower, candidates, final
+    return lower, candidates, final, scores
 
 
 def _choose_neurons(lo, hi, score, phases) -> torch.Tensor:
@@ -291,6 +300,9 @@ def _choose_neurons(lo, hi, score, phases) -> torch.Tensor:
     s = torch.where(free, score + 1e-9 * intercept / intercept.amax(dim=1, keepdim=True).clamp(min=1e-300), -1.0)
     best = s.argmax(dim=1)
     return torch.where(free.any(dim=1), best, -1)
+
+
+SCORES = ("combined", "deeppoly")  # check_relu(scores=): the branching scores
 
 
 class _Sub:
@@ -327,7 +339,7 @@ def _within(known, inherited, spec: Network):
 def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier, *, max_leaves: int,
                max_frontier: int | None, timeout: float | None, batch_size: int | None, t0: float,
                optimise: int = 40, optimise_hidden: int = 20, hidden_after: int = HIDDEN_AFTER, warm_start: bool = True,
-               inherit_bounds: bool = True, **domain_options):
+               inherit_bounds: bool = True, scores: str = "combined", **domain_options):
     """The ReLU-splitting search; `check` has validated the arguments. Returns (verdict,
     counterexample, output, stats). `optimise`: Adam steps of the output bound's slopes and
     multipliers per unproved subdomain; `optimise_hidden`: of the hidden layers' bounds
@@ -336,7 +348,10 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
     `warm_start`: each child's optimisation starts from its parent's final slopes and
     multipliers (the new split's multipliers at 0) instead of from DeepPoly's choice;
     `inherit_bounds`: each child's hidden-layer bounds are intersected with its parent's (sound:
-    the child's inputs are a subset of the parent's), kept beside the frontier in float64."""
+    the child's inputs are a subset of the parent's), kept beside the frontier in float64;
+    `scores`: the branching scores, "combined" or "deeppoly" (SCORES; module docstring)."""
+    if scores not in SCORES:
+        raise ValueError(f"check: unknown branching scores {scores!r}; choose one of {', '.join(SCORES)}")
     spec = network.with_spec(prop.C)
     dom = DeepPoly(sound=True, dtype=domain_options.pop("dtype", torch.float64), **domain_options)
     H = sum(hidden_widths(network))
@@ -376,7 +391,7 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
         if optimise > 0 and not bool(proved.all()):  # alpha/beta-optimised bounds for the others
             todo = ~proved
             sub = _subresult(res, todo)
-            low, candidates, final = _optimised(dom, spec, input_box, phases[todo], sub, prop, optimise,
+            low, candidates, final, opt_scores = _optimised(dom, spec, input_box, phases[todo], sub, prop, optimise,
                                                 init=None if init is None else (init[0][todo], init[1][todo]),
                                                 deadline=None if timeout is None else t0 + timeout)
             if warm_start:
@@ -388,6 +403,9 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
                 stats["found_by"] = "bound minimiser"
                 return "violated", found[0], found[1], stats
             better = prop.proved_by(torch.maximum(low, res.output.lower[todo]))
+            if scores == "combined":
+                score = score.clone()
+                score[todo] += opt_scores.to(score.dtype)
             stats["proved_by_optimised"] = stats.get("proved_by_optimised", 0) + int(better.sum())
             proved = proved.clone()
             proved[todo] = better
