@@ -37,11 +37,12 @@ Branching: BaBSR's intercept score (Bunel et al., "Branch and bound for piecewis
 network verification", JMLR 2020): for an unstable neuron, the amount by which the intercept of
 its upper line, -u l / (u - l), lowers the back-substituted lower bounds of the property's rows,
 sum_r [lam_r]_+ (-u l / (u - l)) with lam_r the row's coefficient on the neuron's ReLU output.
-With `scores="combined"` (the default) it is the sum of two such scores: DeepPoly's chain over
-every row (`branching_scores`, its adaptive slopes) and the optimised bound's chain
-(`reach.crown.back`, the subdomain's chosen slopes and multipliers) over the rows that bound
-leaves unproved; `scores="deeppoly"` is the first alone (the search before 2026-12-24's
-session). BaBSR's second (bias) term is left out. Ties, and neurons whose intercept does not
+By default (`scores="deeppoly"`) the lam_r are DeepPoly's chain's (`branching_scores`, its
+adaptive slopes, every row); `scores="combined"` adds the same score read off the optimised
+bound's chain (`reach.crown.back`, the subdomain's chosen slopes and multipliers) over the rows
+that bound leaves unproved: it decides mnist_fc 256x4 / prop 10 at 0.05, which the default does
+not in 300 s, but loses prop 0 at 0.05 and is 3.5x slower on prop 14 (docs/reach.md), so it is
+an option. BaBSR's second (bias) term is left out. Ties, and neurons whose intercept does not
 reach the property (score 0), fall back to the intercept itself, scaled down, so the widest
 relaxation among them is split. The choice of neuron never touches soundness: the two children
 of any split partition the subdomain's inputs.
@@ -217,7 +218,7 @@ def _merge(given, known):
 
 
 def _optimised(dom: DeepPoly, spec: Network, input_box: Box, phases, res, prop, iters: int, lr: float = 0.1,
-               init=None, deadline: float | None = None):
+               init=None, deadline: float | None = None, with_scores: bool = False):
     """Output lower bounds (B, R) from DeepPoly with alpha-CROWN lower slopes and beta-CROWN
     multipliers of the split constraints, chosen by `iters` Adam steps on `reach.crown.output_lower` (the
     property's rows not yet proved weigh in), then applied in one sound DeepPoly call
@@ -226,8 +227,9 @@ def _optimised(dom: DeepPoly, spec: Network, input_box: Box, phases, res, prop, 
     `init`: (alpha (B, H), beta (B, R, H)) to start from (the parent's, warm start), or None for
     DeepPoly's adaptive slopes and zero multipliers. Fewer steps once the perf_counter clock
     passes `deadline`. Returns the bounds, the bound minimisers (attack candidates), the final
-    (alpha, beta), float32, for the children, and BaBSR's intercept scores (B, H) of the
-    optimised chain over the rows it leaves below d (reach.crown.back's `scores`), float32."""
+    (alpha, beta), float32, for the children, and with `with_scores` BaBSR's intercept scores
+    (B, H) of the optimised chain over the rows it leaves below d (reach.crown.back's `scores`),
+    float32 (else None)."""
     B = phases.shape[0]
     params = spec.params(CHOICE)
     bounds = [(l.detach().to(CHOICE), u.detach().to(CHOICE)) for l, u in res.layer_bounds]
@@ -275,9 +277,11 @@ def _optimised(dom: DeepPoly, spec: Network, input_box: Box, phases, res, prop, 
                     b.clamp_(min=0)
     with torch.no_grad():
         est, positive = output_lower(params, x_lo, x_hi, bounds, alpha, beta, signs, minimisers=True)
-        per = []  # from the last ReLU layer down
-        output_lower(params, x_lo, x_hi, bounds, alpha, beta, signs, scores=per, row_weights=(est <= d).to(CHOICE))
-        scores = torch.cat(per[::-1], dim=1)
+        scores = None
+        if with_scores:
+            per = []  # from the last ReLU layer down
+            output_lower(params, x_lo, x_hi, bounds, alpha, beta, signs, scores=per, row_weights=(est <= d).to(CHOICE))
+            scores = torch.cat(per[::-1], dim=1)
         candidates = torch.where(positive, input_box.lower.unsqueeze(0).unsqueeze(0),
                                  input_box.upper.unsqueeze(0).unsqueeze(0))  # vertices of the box as given
         lagrange = [None if b is None else (b * s.unsqueeze(1)).double() for b, s in zip(beta, signs)]
@@ -302,7 +306,7 @@ def _choose_neurons(lo, hi, score, phases) -> torch.Tensor:
     return torch.where(free.any(dim=1), best, -1)
 
 
-SCORES = ("combined", "deeppoly")  # check_relu(scores=): the branching scores
+SCORES = ("deeppoly", "combined")  # check_relu(scores=): the branching scores
 
 
 class _Sub:
@@ -339,7 +343,7 @@ def _within(known, inherited, spec: Network):
 def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier, *, max_leaves: int,
                max_frontier: int | None, timeout: float | None, batch_size: int | None, t0: float,
                optimise: int = 40, optimise_hidden: int = 20, hidden_after: int = HIDDEN_AFTER, warm_start: bool = True,
-               inherit_bounds: bool = True, scores: str = "combined", **domain_options):
+               inherit_bounds: bool = True, scores: str = "deeppoly", **domain_options):
     """The ReLU-splitting search; `check` has validated the arguments. Returns (verdict,
     counterexample, output, stats). `optimise`: Adam steps of the output bound's slopes and
     multipliers per unproved subdomain; `optimise_hidden`: of the hidden layers' bounds
@@ -349,7 +353,7 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
     multipliers (the new split's multipliers at 0) instead of from DeepPoly's choice;
     `inherit_bounds`: each child's hidden-layer bounds are intersected with its parent's (sound:
     the child's inputs are a subset of the parent's), kept beside the frontier in float64;
-    `scores`: the branching scores, "combined" or "deeppoly" (SCORES; module docstring)."""
+    `scores`: the branching scores, "deeppoly" or "combined" (SCORES; module docstring)."""
     if scores not in SCORES:
         raise ValueError(f"check: unknown branching scores {scores!r}; choose one of {', '.join(SCORES)}")
     spec = network.with_spec(prop.C)
@@ -393,7 +397,8 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
             sub = _subresult(res, todo)
             low, candidates, final, opt_scores = _optimised(dom, spec, input_box, phases[todo], sub, prop, optimise,
                                                 init=None if init is None else (init[0][todo], init[1][todo]),
-                                                deadline=None if timeout is None else t0 + timeout)
+                                                deadline=None if timeout is None else t0 + timeout,
+                                                with_scores=scores == "combined")
             if warm_start:
                 ends = (torch.zeros(phases.shape[0], H), torch.zeros(phases.shape[0], R, H))
                 ends[0][todo], ends[1][todo] = final

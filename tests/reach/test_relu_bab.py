@@ -27,10 +27,11 @@ CASES = [([3, 8, 8, 1], 0.5), ([5, 12, 12, 1], 0.3), ([6, 16, 8, 8, 1], 0.25), (
 
 # the search's options: as shipped, and each of its bound improvements switched off
 OPTIONS = [{}, {"hidden_after": 1}, {"warm_start": False}, {"optimise_hidden": 0}, {"inherit_bounds": False},
-           {"optimise": 0, "optimise_hidden": 0, "inherit_bounds": False}]
+           {"optimise": 0, "optimise_hidden": 0, "inherit_bounds": False}, {"scores": "combined"}]
 
 
-@pytest.mark.parametrize("options", OPTIONS, ids=["default", "hidden-first", "cold", "no-hidden", "no-inherit", "plain"])
+@pytest.mark.parametrize("options", OPTIONS, ids=["default", "hidden-first", "cold", "no-hidden", "no-inherit", "plain",
+                                                  "combined-scores"])
 @pytest.mark.parametrize("widths,radius", CASES)
 def test_relu_bab_agrees_with_the_exact_reference(widths, radius, options):
     net = random_network(widths, seed=sum(widths))
@@ -297,3 +298,64 @@ def test_a_planted_over_tight_inheritance_is_caught(monkeypatch):
 
     misses, _, _ = _search_misses(monkeypatch, narrowed)
     assert misses > 0
+
+
+def _chain_inputs(seed):
+    """A spec network, its box, DeepPoly's (unsound-mode) result on it and the params, float64."""
+    net = random_network([5, 12, 10, 8, 3], seed=seed)
+    c = torch.from_numpy(np.random.default_rng(seed).standard_normal(5))
+    box = Box(c - 0.4, c + 0.4)
+    eye = torch.eye(3, dtype=torch.float64)  # unsafe: any output >= 0, one row each
+    prop = LinearProperty([(-eye[r:r + 1], torch.zeros(1, dtype=torch.float64)) for r in range(3)])
+    spec = net.with_spec(prop.C)
+    res = DeepPoly(sound=False).run(spec, Box(box.lower.unsqueeze(0), box.upper.unsqueeze(0)), branching_scores=True)
+    return spec, box, res, spec.params(torch.float64)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_crown_intercept_scores_are_deeppolys_for_its_slopes(seed):
+    """reach.crown.back's BaBSR scores, with DeepPoly's adaptive slopes and every row weighted 1,
+    are the scores DeepPoly's own chain reports (the two chains are the same algebra), so the
+    optimised chain's scores in the ReLU search mean what its DeepPoly scores mean."""
+    from reach.crown import output_lower
+    spec, box, res, params = _chain_inputs(seed)
+    bounds = [(l, u) for l, u in res.layer_bounds]
+    alpha = [(u > -l).double() if layer.relu else None for (l, u), layer in zip(bounds, spec.layers)]
+    per = []
+    output_lower(params, box.lower.unsqueeze(0), box.upper.unsqueeze(0), bounds, alpha, None, None, scores=per)
+    relu = [k for k, layer in enumerate(spec.layers) if layer.relu]
+    ours = per[::-1]
+    assert len(ours) == len(relu)
+    for k, mine in zip(relu, ours):
+        torch.testing.assert_close(mine, res.extra["branching_scores"][k], rtol=1e-9, atol=1e-12)
+    assert any(bool((m > 0).any()) for m in ours), "no unstable neuron: the test would compare zeros"
+
+
+def test_crown_intercept_scores_weigh_each_row():
+    """Row weights are linear: the scores with weights w are sum_r w_r (scores of row r alone), and
+    a row weighted 0 adds nothing (the ReLU search weighs only the rows still unproved)."""
+    from reach.crown import output_lower
+    spec, box, res, params = _chain_inputs(3)
+    bounds = [(l, u) for l, u in res.layer_bounds]
+    alpha = [(0.3 * torch.ones_like(l)) if layer.relu else None for (l, u), layer in zip(bounds, spec.layers)]
+    R = params[-1].W.shape[0]
+
+    def scores(w):
+        per = []
+        output_lower(params, box.lower.unsqueeze(0), box.upper.unsqueeze(0), bounds, alpha, None, None, scores=per,
+                     row_weights=w)
+        return torch.cat(per, dim=1)
+
+    assert R == 3
+    w = torch.tensor([[0.0, 2.0, 0.5]], dtype=torch.float64)
+    alone = [scores(torch.eye(R, dtype=torch.float64)[r:r + 1]) for r in range(R)]
+    torch.testing.assert_close(scores(w), sum(w[0, r] * alone[r] for r in range(R)))
+    torch.testing.assert_close(scores(None), sum(alone))
+    assert bool((alone[1] > 0).any())
+
+
+def test_unknown_branching_scores_are_refused():
+    net = random_network([3, 8, 8, 1], seed=0)
+    box = Box(torch.zeros(3, dtype=torch.float64), torch.ones(3, dtype=torch.float64))
+    with pytest.raises(ValueError, match="branching scores 'fsb'"):
+        reach.check(net, box, _at_most(net, box, 0.0), split="relu", scores="fsb")
