@@ -13,8 +13,9 @@ verify's time split between a proving and a falsifying run. Variants (keyword ar
 (warm_start=False), "no inherit" (inherit_bounds=False: children do not start from their
 parent's hidden-layer bounds) and "plain" (optimise=20, optimise_hidden=0, warm_start=False,
 inherit_bounds=False: the search as it was before c975c1d, except that its choices now run in
-float32), "combined" (scores="combined": BaBSR's scores from DeepPoly's chain plus the optimised
-bound's, over its unproved rows). Domains: those ReLU splitting takes (reach.bab.RELU_DOMAINS; default deeppoly-native,
+float32), "deeppoly scores" (scores="deeppoly": BaBSR's scores from DeepPoly's chain alone, not
+plus the optimised bound's over its unproved rows, the default) and "hidden 60" (optimise_hidden=60: three times the Adam steps
+of the hidden layers' bounds). Domains: those ReLU splitting takes (reach.bab.RELU_DOMAINS; default deeppoly-native,
 verify's default: its split-constrained bounds and branching scores in the C++ kernel).
 Prints a table and writes JSON (default benchmarks/results/relu_bab.json) with the commit.
 """
@@ -44,7 +45,7 @@ INSTANCES = [("256x4", "prop_8_0.03"), ("256x4", "prop_11_0.05"), ("256x4", "pro
 VARIANTS = {"shipped": {}, "no hidden": {"optimise_hidden": 0}, "cold": {"warm_start": False},
             "no inherit": {"inherit_bounds": False},
             "plain": {"optimise": 20, "optimise_hidden": 0, "warm_start": False, "inherit_bounds": False},
-            "combined": {"scores": "combined"}}
+            "deeppoly scores": {"scores": "deeppoly"}, "hidden 60": {"optimise_hidden": 60}}
 
 
 def main(argv=None) -> int:

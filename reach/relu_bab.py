@@ -37,12 +37,13 @@ Branching: BaBSR's intercept score (Bunel et al., "Branch and bound for piecewis
 network verification", JMLR 2020): for an unstable neuron, the amount by which the intercept of
 its upper line, -u l / (u - l), lowers the back-substituted lower bounds of the property's rows,
 sum_r [lam_r]_+ (-u l / (u - l)) with lam_r the row's coefficient on the neuron's ReLU output.
-By default (`scores="deeppoly"`) the lam_r are DeepPoly's chain's (`branching_scores`, its
-adaptive slopes, every row); `scores="combined"` adds the same score read off the optimised
+By default (`scores="combined"`) the score is the sum of two such scores: DeepPoly's chain's
+(`branching_scores`, its adaptive slopes, every row) and the same read off the optimised
 bound's chain (`reach.crown.back`, the subdomain's chosen slopes and multipliers) over the rows
-that bound leaves unproved: it decides mnist_fc 256x4 / prop 10 at 0.05, which the default does
-not in 300 s, but loses prop 0 at 0.05 and is 3.5x slower on prop 14 (docs/reach.md), so it is
-an option. BaBSR's second (bias) term is left out. Ties, and neurons whose intercept does not
+that bound leaves unproved; `scores="deeppoly"` is the first alone (the search before
+2026-12-24). Measured on mnist_fc (docs/reach.md, "Combined scores"): the sum decides 256x4 /
+prop 10 at 0.05, which DeepPoly's alone does not in 300 s, and closes more of the hard trees,
+but proves the easier ones with more subdomains (prop 14 at 0.05 in 168 s against 76 s). BaBSR's second (bias) term is left out. Ties, and neurons whose intercept does not
 reach the property (score 0), fall back to the intercept itself, scaled down, so the widest
 relaxation among them is split. The choice of neuron never touches soundness: the two children
 of any split partition the subdomain's inputs.
@@ -306,7 +307,7 @@ def _choose_neurons(lo, hi, score, phases) -> torch.Tensor:
     return torch.where(free.any(dim=1), best, -1)
 
 
-SCORES = ("deeppoly", "combined")  # check_relu(scores=): the branching scores
+SCORES = ("combined", "deeppoly")  # check_relu(scores=): the branching scores
 
 
 class _Sub:
@@ -343,7 +344,7 @@ def _within(known, inherited, spec: Network):
 def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier, *, max_leaves: int,
                max_frontier: int | None, timeout: float | None, batch_size: int | None, t0: float,
                optimise: int = 40, optimise_hidden: int = 20, hidden_after: int = HIDDEN_AFTER, warm_start: bool = True,
-               inherit_bounds: bool = True, scores: str = "deeppoly", **domain_options):
+               inherit_bounds: bool = True, scores: str = "combined", **domain_options):
     """The ReLU-splitting search; `check` has validated the arguments. Returns (verdict,
     counterexample, output, stats). `optimise`: Adam steps of the output bound's slopes and
     multipliers per unproved subdomain; `optimise_hidden`: of the hidden layers' bounds
@@ -353,7 +354,7 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
     multipliers (the new split's multipliers at 0) instead of from DeepPoly's choice;
     `inherit_bounds`: each child's hidden-layer bounds are intersected with its parent's (sound:
     the child's inputs are a subset of the parent's), kept beside the frontier in float64;
-    `scores`: the branching scores, "deeppoly" or "combined" (SCORES; module docstring)."""
+    `scores`: the branching scores, "combined" or "deeppoly" (SCORES; module docstring)."""
     if scores not in SCORES:
         raise ValueError(f"check: unknown branching scores {scores!r}; choose one of {', '.join(SCORES)}")
     spec = network.with_spec(prop.C)

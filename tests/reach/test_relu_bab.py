@@ -27,11 +27,11 @@ CASES = [([3, 8, 8, 1], 0.5), ([5, 12, 12, 1], 0.3), ([6, 16, 8, 8, 1], 0.25), (
 
 # the search's options: as shipped, and each of its bound improvements switched off
 OPTIONS = [{}, {"hidden_after": 1}, {"warm_start": False}, {"optimise_hidden": 0}, {"inherit_bounds": False},
-           {"optimise": 0, "optimise_hidden": 0, "inherit_bounds": False}, {"scores": "combined"}]
+           {"optimise": 0, "optimise_hidden": 0, "inherit_bounds": False}, {"scores": "deeppoly"}]
 
 
 @pytest.mark.parametrize("options", OPTIONS, ids=["default", "hidden-first", "cold", "no-hidden", "no-inherit", "plain",
-                                                  "combined-scores"])
+                                                  "deeppoly-scores"])
 @pytest.mark.parametrize("widths,radius", CASES)
 def test_relu_bab_agrees_with_the_exact_reference(widths, radius, options):
     net = random_network(widths, seed=sum(widths))
