@@ -38,15 +38,16 @@ network verification", JMLR 2020): for an unstable neuron, the amount by which t
 its upper line, -u l / (u - l), lowers the back-substituted lower bounds of the property's rows,
 sum_r [lam_r]_+ (-u l / (u - l)) with lam_r the row's coefficient on the neuron's ReLU output.
 By default (`scores="combined"`) the score is the sum of two such scores: DeepPoly's chain's
-(`branching_scores`, its adaptive slopes, every row) and the same read off the optimised
-bound's chain (`reach.crown.back`, the subdomain's chosen slopes and multipliers) over the rows
-that bound leaves unproved; `scores="deeppoly"` is the first alone (the search before
-2026-12-24). Measured on mnist_fc (docs/reach.md, "Combined scores"): the sum decides 256x4 /
-prop 10 at 0.05, which DeepPoly's alone does not in 300 s, and closes more of the hard trees,
-but proves the easier ones with more subdomains (prop 14 at 0.05 in 168 s against 76 s). BaBSR's second (bias) term is left out. Ties, and neurons whose intercept does not
-reach the property (score 0), fall back to the intercept itself, scaled down, so the widest
-relaxation among them is split. The choice of neuron never touches soundness: the two children
-of any split partition the subdomain's inputs.
+(`branching_scores`, its adaptive slopes, every row) and the same read off the optimised bound's
+chain (`reach.crown.back`, the subdomain's chosen slopes and multipliers) over the rows that
+bound leaves unproved; `scores="deeppoly"` is the first alone (the search before 2026-12-24).
+Measured on mnist_fc (docs/reach.md, "Combined scores"): the sum decides 256x4 / prop 10 at
+0.05, which DeepPoly's alone does not in 300 s, and closes more of the hard trees, but proves
+the easier ones with more subdomains (prop 14 at 0.05 in 168 s against 76 s). BaBSR's second
+(bias) term is left out. Ties, and neurons whose intercept does not reach the property (score
+0), fall back to the intercept itself, scaled down, so the widest relaxation among them is
+split. The choice of neuron never touches soundness: the two children of any split partition the
+subdomain's inputs.
 
 Memory: the frontier is a (N, H) int8 tensor of phases (H hidden neurons; 0 free, +1 active,
 -1 inactive), at most `max_frontier` rows; hitting that cap, like `max_leaves` (subdomains
