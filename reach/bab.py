@@ -42,7 +42,7 @@ from .property import LinearProperty
 from .domains.deeppoly import DeepPoly
 from .relu_bab import check_relu, flat_hidden, hidden_widths, per_layer, relu_batch_size
 
-__all__ = ["check", "CheckResult", "split_by_ratio", "RatioResult", "SPLITS", "CHECK_SPLITS", "AUTO_INPUT_DIMS",
+__all__ = ["check", "CheckResult", "effective_split", "split_by_ratio", "RatioResult", "SPLITS", "CHECK_SPLITS", "AUTO_INPUT_DIMS",
            "RATIO_DENOMINATORS"]
 
 SPLITS = ("longest", "smear", "sb")  # input-splitting heuristics
@@ -78,6 +78,22 @@ def _single_box(box, what: str, n: int) -> Box:
     if box.dim != n:
         raise ValueError(f"{what} has dimension {box.dim} but the network needs {n}")
     return box.to(torch.float64)
+
+
+def _effective(network: Network, mask: torch.Tensor, domain: str, split: str) -> str:
+    if split == "auto":
+        relu_ok = domain in RELU_DOMAINS and sum(hidden_widths(network)) > 0
+        return "relu" if relu_ok and int(mask.sum()) > AUTO_INPUT_DIMS else "smear"
+    return "smear" if split == "input" else split
+
+
+def effective_split(network: Network, input_box: Box, domain: str = "deeppoly", split: str = "auto",
+                    split_dims: Sequence[int] | None = None) -> str:
+    """The heuristic `check(network, input_box, ..., domain, split=split)` runs: "auto" resolved
+    (ReLU splitting for more than AUTO_INPUT_DIMS splittable inputs with a ReLU domain, else
+    "smear"), "input" as "smear", any other name as given (`check` validates it)."""
+    box = _single_box(input_box, "effective_split: input_box", network.input_dim)
+    return _effective(network, _split_mask(box, split_dims), domain, split)
 
 
 def _split_mask(input_box: Box, split_dims: Sequence[int] | None) -> torch.Tensor:
@@ -373,11 +389,7 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
     if dtype not in (torch.float32, torch.float64):
         raise ValueError(f"check: dtype must be torch.float32 or torch.float64, got {dtype!r}")
     mask = _split_mask(input_box, split_dims)
-    if split == "auto":
-        relu_ok = domain in RELU_DOMAINS and sum(hidden_widths(network)) > 0
-        split = "relu" if relu_ok and int(mask.sum()) > AUTO_INPUT_DIMS else "smear"
-    elif split == "input":
-        split = "smear"
+    split = _effective(network, mask, domain, split)
     gen = torch.Generator().manual_seed(seed)
     falsifier = _Falsifier(network, prop, input_box, attack_samples, gen)
     if split == "relu":

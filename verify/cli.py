@@ -630,7 +630,7 @@ def build_parser() -> argparse.ArgumentParser:
                             "ReLU phases; auto (default): input for up to 10 inputs, relu above")
         q.add_argument("--attack-share", type=_share, default=0.2,
                        help="share of the time for a second, falsification-minded run (interval, longest edge; "
-                            "default 0.2); 0 disables")
+                            "default 0.2) after input splitting; 0 disables. A ReLU-split box gets one run")
         q.add_argument("--threads", type=_positive_int, default=1,
                        help="torch threads for the search (default 1: faster on these small networks, see "
                             "docs/verify.md, Threads)")

@@ -34,7 +34,7 @@ import torch
 
 import reach
 from reach import Box, Network, NetworkFormatError
-from reach.bab import CHECK_SPLITS, RELU_DOMAINS
+from reach.bab import CHECK_SPLITS, RELU_DOMAINS, effective_split
 from reach.files import read_maybe_gzipped
 from reach.onnx import load_onnx
 from reach.vnnlib import VnnlibError, VnnlibSpec, read_vnnlib
@@ -60,7 +60,7 @@ class Options:
     domain: str = "deeppoly-native"  # DeepPoly in reach's C++ kernel (the torch code where it cannot be built)
     split: str = "auto"  # reach.bab.CHECK_SPLITS: an input heuristic, "relu" or "auto"
     max_leaves: int = 1_000_000  # leaves (input splitting) or subdomains (relu) per input box
-    attack_share: float = 0.2  # share of each box's time for the falsification-minded second run
+    attack_share: float = 0.2  # share of each box's time for the falsification-minded second run (input splitting)
 
     def __post_init__(self):
         if self.domain not in reach.DOMAINS:
@@ -241,8 +241,12 @@ def decide(model: Model, spec: VnnlibSpec, timeout: float | None = None, options
     longest-edge splits, 1024 attack samples per leaf: cheap boxes, so many small leaves for
     the falsifier) for the rest. Either may prove or refute; a refutation counts only after
     onnxruntime confirms it. (Measured on ACAS Xu 1_9 / property 7: the first run alone times
-    out, the second finds the counterexample in 10-20 s.) The time is checked between runs, and
-    by `reach.check` between its rounds; `within` makes it hard."""
+    out, the second finds the counterexample in 10-20 s.) A box the first run searches by ReLU
+    splitting gets that run alone, for all of its share: the ReLU search attacks in every round
+    itself (samples, gradient steps, its bounds' minimisers, a targeted attack), and in 2026's
+    mnist_fc runs (318 decisions stored in benchmarks/results) the second run never decided an
+    instance, while it took a fifth of the time from proofs that stopped short. The time is
+    checked between runs, and by `reach.check` between its rounds; `within` makes it hard."""
     t0 = time.perf_counter() if t0 is None else t0
     options = Options() if options is None else options
     deadline = t0 + timeout if timeout else None
@@ -256,8 +260,8 @@ def decide(model: Model, spec: VnnlibSpec, timeout: float | None = None, options
     for k, (box, polys) in enumerate(spec.cases):
         target = reach.LinearProperty(polys)
         runs = [(options.domain, options.split, 1.0 - options.attack_share, 64), ("interval", "longest", 1.0, 1024)]
-        if options.attack_share <= 0:
-            runs = runs[:1]
+        if options.attack_share <= 0 or effective_split(net, box, options.domain, options.split) == "relu":
+            runs = [(options.domain, options.split, 1.0, 64)]
         decided = False
         for run_i, (dom, spl, share, attack) in enumerate(runs):
             left = None if deadline is None else deadline - time.perf_counter()

@@ -1,0 +1,69 @@
+"""`verify.decide.decide`'s runs per input box: the proving run, then (input splitting only) the
+falsification-minded one; a box searched by ReLU splitting gets its whole share in one run (the
+ReLU search attacks every round itself). `reach.check` is recorded, not run."""
+
+from pathlib import Path
+
+import pytest
+import torch
+
+import reach
+from reach import Box
+from reach.bab import AUTO_INPUT_DIMS
+from reach.testing import random_network
+from reach.vnnlib import VnnlibSpec
+from verify.decide import Model, Options, decide
+
+
+def _record(monkeypatch):
+    calls = []
+
+    def check(net, box, target, domain, *, timeout=None, split=None, **kwargs):
+        calls.append((domain, split, timeout))
+        return reach.CheckResult("unknown", None, None, None, [], {})
+
+    monkeypatch.setattr(reach, "check", check)
+    return calls
+
+
+def _instance(n_inputs: int):
+    net = random_network([n_inputs, 6, 2], seed=n_inputs)
+    box = Box(torch.zeros(n_inputs, dtype=torch.float64), torch.ones(n_inputs, dtype=torch.float64))
+    A = torch.tensor([[1.0, -1.0]], dtype=torch.float64)  # unsafe: y0 <= y1
+    spec = VnnlibSpec(n_inputs, 2, [(box, [(A, torch.zeros(1, dtype=torch.float64))])])
+    return Model(Path("net.onnx"), net, None, [1, n_inputs]), spec
+
+
+@pytest.mark.parametrize("split", ["auto", "relu"])
+def test_a_box_searched_by_relu_splitting_gets_one_run_with_all_its_time(monkeypatch, split):
+    calls = _record(monkeypatch)
+    model, spec = _instance(AUTO_INPUT_DIMS + 2)
+    decide(model, spec, timeout=10.0, options=Options(split=split))
+    assert len(calls) == 1, calls
+    domain, got_split, budget = calls[0]
+    assert (domain, got_split) == ("deeppoly-native", split) and 9.0 < budget <= 10.0
+
+
+def test_an_input_split_box_gets_the_proving_run_then_the_falsification_run(monkeypatch):
+    calls = _record(monkeypatch)
+    model, spec = _instance(AUTO_INPUT_DIMS)  # auto: input splitting
+    decide(model, spec, timeout=10.0, options=Options())
+    assert [c[:2] for c in calls] == [("deeppoly-native", "auto"), ("interval", "longest")]
+    assert 7.0 < calls[0][2] <= 8.0  # 1 - attack_share of the time
+    assert 9.0 < calls[1][2] <= 10.0  # what is left (the recorded first run returned at once)
+    calls.clear()
+    decide(model, spec, timeout=10.0, options=Options(split="smear", attack_share=0.0))
+    assert [c[:2] for c in calls] == [("deeppoly-native", "smear")]
+
+
+def test_effective_split_is_what_check_runs():
+    net = random_network([AUTO_INPUT_DIMS + 1, 4, 1], seed=0)
+    lo = torch.zeros(AUTO_INPUT_DIMS + 1, dtype=torch.float64)
+    wide, thin = Box(lo, lo + 1), Box(lo, torch.cat([torch.ones(AUTO_INPUT_DIMS), torch.zeros(1)]).double())
+    assert reach.bab.effective_split(net, wide) == "relu"
+    assert reach.bab.effective_split(net, thin) == "smear"  # a zero-width input is not splittable
+    assert reach.bab.effective_split(net, wide, "zonotope") == "smear"  # ReLU splitting needs DeepPoly
+    assert reach.bab.effective_split(net, wide, split="input") == "smear"
+    assert reach.bab.effective_split(net, wide, split="longest") == "longest"
+    target = reach.LinearProperty([(torch.ones(1, 1, dtype=torch.float64), torch.tensor([-1e9], dtype=torch.float64))])
+    assert reach.check(net, wide, target, split="auto").stats["split"] == "relu"
