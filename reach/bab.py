@@ -42,8 +42,8 @@ from .property import LinearProperty
 from .domains.deeppoly import DeepPoly
 from .relu_bab import check_relu, flat_hidden, hidden_widths, per_layer, relu_batch_size
 
-__all__ = ["check", "CheckResult", "effective_split", "split_by_ratio", "RatioResult", "SPLITS", "CHECK_SPLITS", "AUTO_INPUT_DIMS",
-           "RATIO_DENOMINATORS"]
+__all__ = ["check", "CheckResult", "effective_split", "split_by_ratio", "RatioResult", "SPLITS", "CHECK_SPLITS",
+           "AUTO_INPUT_DIMS", "RATIO_DENOMINATORS"]
 
 SPLITS = ("longest", "smear", "sb")  # input-splitting heuristics
 CHECK_SPLITS = SPLITS + ("input", "relu", "auto")  # what check(split=) accepts: "input" is "smear"
