@@ -48,6 +48,23 @@ class Adam:
         for p in self.params:
             p.grad = None
 
+    def keep(self, mask: torch.Tensor) -> list:
+        """Go on with the rows `mask` (a bool or index tensor over dim 0, the batch) of every
+        tensor, each row's moments, gradient and step count as they were: returns the new leaf tensors
+        (they require grad), which the caller uses from here on in place of the old ones. Rows
+        are independent under Adam, so the kept rows take exactly the steps they would have
+        taken with the others still there."""
+        kept = []
+        for p in self.params:
+            q = p.detach()[mask].requires_grad_(True)
+            if p.grad is not None:
+                q.grad = p.grad[mask]
+            kept.append(q)
+        self.params = kept
+        self.m = [m[mask] for m in self.m]
+        self.v = [v[mask] for v in self.v]
+        return self.params
+
     @torch.no_grad()
     def step(self) -> None:
         if not self.params:

@@ -260,23 +260,48 @@ def _optimised(dom: DeepPoly, spec: Network, input_box: Box, phases, res, prop, 
         beta.append(b)
     opt = Adam(opt_vars, lr=lr)
     d = prop.d.to(CHOICE)
+    # the subdomains still optimised: one whose rows are all above d (by the unsound estimate)
+    # keeps the slopes and multipliers it had there and leaves the batch, so the later steps
+    # cost what the open ones need (each subdomain's loss is its own, so the others' steps are
+    # unchanged; kept in the batch it would drift on its moments)
+    full = [v.detach().clone() for v in opt_vars]  # (B, ...) each: where every subdomain ends
+    act = torch.arange(B)  # the rows of `full` still optimised
+    relu_k = [k for k, layer in enumerate(spec.layers) if layer.relu]
+    cur_bounds, cur_signs, cur_lo, cur_hi = bounds, signs, x_lo, x_hi
     for _ in range(iters):
         if deadline is not None and time.perf_counter() > deadline:
             break
         with torch.enable_grad():
-            lower = output_lower(params, x_lo, x_hi, bounds, alpha, beta, signs)
+            lower = output_lower(params, cur_lo, cur_hi, cur_bounds, alpha, beta, cur_signs)
             short = (lower - d).clamp(max=0)
-            if not bool((short < 0).any()):  # every row above d (by the unsound estimate): stop here
+            open_ = (short < 0).any(dim=1)
+            if not bool(open_.any()):  # every row above d (by the unsound estimate): stop here
                 break
             loss = -short.sum()  # push the rows that are not yet above d
             opt.zero_grad()
             loss.backward()
+        if not bool(open_.all()):
+            with torch.no_grad():
+                for f, v in zip(full, opt.params):
+                    f[act[~open_]] = v.detach()[~open_]
+            act = act[open_]
+            kept = opt.keep(open_)
+            for j, k in enumerate(relu_k):
+                alpha[k], beta[k] = kept[2 * j], kept[2 * j + 1]
+            cur_bounds = [(l[open_], u[open_]) for l, u in cur_bounds]
+            cur_signs = [None if sg is None else sg[open_] for sg in cur_signs]
+            cur_lo, cur_hi = cur_lo[open_], cur_hi[open_]
         opt.step()
         with torch.no_grad():
             for a, b in zip(alpha, beta):
                 if a is not None:
                     a.clamp_(0, 1)
                     b.clamp_(min=0)
+    with torch.no_grad():
+        for f, v in zip(full, opt.params):
+            f[act] = v.detach()
+    for j, k in enumerate(relu_k):
+        alpha[k], beta[k] = full[2 * j], full[2 * j + 1]
     with torch.no_grad():
         est, positive = output_lower(params, x_lo, x_hi, bounds, alpha, beta, signs, minimisers=True)
         scores = None

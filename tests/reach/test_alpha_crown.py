@@ -199,3 +199,33 @@ def test_the_written_out_adam_steps_as_torch_optim_adam():
             opt.step()
     assert all(torch.equal(p, q) for p, q in zip(ps, qs))
     assert bool(((ps[0] - start).abs() > 0).all())  # every coordinate moved
+
+
+def test_adam_keep_goes_on_with_the_kept_rows_as_if_the_others_were_there():
+    """Adam.keep(mask) (the ReLU search drops a subdomain from its Adam steps once its bound is
+    estimated above d): after it, the kept rows take the steps the full batch would have given
+    them, bit for bit, when each row's loss is its own; the gradient already computed for this
+    step comes along."""
+    from reach.crown import Adam
+
+    torch.manual_seed(1)
+    a0, b0 = torch.randn(6, 4), torch.randn(6, 3, 4)
+    full = [a0.clone().requires_grad_(True), b0.clone().requires_grad_(True)]
+    part = [a0.clone().requires_grad_(True), b0.clone().requires_grad_(True)]
+    mask = torch.tensor([True, False, True, True, False, True])
+
+    def loss(a, b):  # one term per row: row i's loss depends on row i only
+        return ((a.sin()[:, None, :] * b).sum(dim=(1, 2)) ** 2).sum()
+
+    f_opt, p_opt = Adam(full, lr=0.05), Adam(part, lr=0.05)
+    for t in range(12):
+        for opt, xs in ((f_opt, full), (p_opt, part)):
+            opt.zero_grad()
+            loss(*xs).backward()
+        if t == 4:
+            part = p_opt.keep(mask)
+            assert part[0].shape == (4, 4) and part[0].grad is not None and part[0].is_leaf
+        f_opt.step()
+        p_opt.step()
+    assert torch.equal(full[0][mask], part[0]) and torch.equal(full[1][mask], part[1])
+    assert not torch.equal(full[0][mask], a0[mask])
