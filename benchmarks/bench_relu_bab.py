@@ -45,7 +45,9 @@ INSTANCES = [("256x4", "prop_8_0.03"), ("256x4", "prop_11_0.05"), ("256x4", "pro
 VARIANTS = {"shipped": {}, "no hidden": {"optimise_hidden": 0}, "cold": {"warm_start": False},
             "no inherit": {"inherit_bounds": False},
             "plain": {"optimise": 20, "optimise_hidden": 0, "warm_start": False, "inherit_bounds": False},
-            "deeppoly scores": {"scores": "deeppoly"}, "hidden 60": {"optimise_hidden": 60}}
+            "deeppoly scores": {"scores": "deeppoly"}, "hidden 60": {"optimise_hidden": 60},
+            "optimise 20": {"optimise": 20}, "optimise 10": {"optimise": 10},
+            "optimise 80": {"optimise": 80}, "optimise 160": {"optimise": 160}}
 
 
 def main(argv=None) -> int:
