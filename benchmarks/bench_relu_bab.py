@@ -47,7 +47,8 @@ VARIANTS = {"shipped": {}, "no hidden": {"optimise_hidden": 0}, "cold": {"warm_s
             "plain": {"optimise": 20, "optimise_hidden": 0, "warm_start": False, "inherit_bounds": False},
             "deeppoly scores": {"scores": "deeppoly"}, "hidden 60": {"optimise_hidden": 60},
             "optimise 20": {"optimise": 20}, "optimise 10": {"optimise": 10},
-            "optimise 80": {"optimise": 80}, "optimise 160": {"optimise": 160}}
+            "optimise 80": {"optimise": 80}, "optimise 160": {"optimise": 160},
+            "float32": {"dtype": torch.float32}}
 
 
 def main(argv=None) -> int:
@@ -94,7 +95,8 @@ def main(argv=None) -> int:
                 kw = VARIANTS[name]
                 t = time.perf_counter()
                 r = reach.check(net, box, target, domain, split="relu", timeout=args.timeout, max_leaves=10**7, **kw)
-                row = {"model": model, "property": prop, "variant": name, "domain": domain, "options": kw,
+                row = {"model": model, "property": prop, "variant": name, "domain": domain,
+                       "options": {k: (v if isinstance(v, (int, float, str, bool)) else str(v)) for k, v in kw.items()},
                        "verdict": r.verdict, "subdomains": int(r.stats["leaves"]),
                        "seconds": round(time.perf_counter() - t, 2), "closed": round(float(r.stats["closed"]), 4),
                        "unstable_root": r.stats.get("unstable_root"),
