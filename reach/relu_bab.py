@@ -21,7 +21,9 @@ constraints cut out; with them (at the optimum) over that polytope. One that sta
 with nothing left to split stops the search ("nothing to split"). Warm start: a child's Adam
 steps start from its parent's final slopes and multipliers (the new split's multiplier at 0),
 kept beside the frontier in float32, so the optimisation goes on down the tree instead of
-restarting at every subdomain.
+restarting at every subdomain. A subdomain whose rows the estimate puts above d leaves the
+batch with the slopes and multipliers of that step (`reach.crown.Adam.keep`), so the later
+steps cost what the open ones need.
 
 Hidden layers' bounds (`tighten_hidden`, alpha-CROWN's intermediate bounds), once, over the
 whole box, when HIDDEN_AFTER = 4 rounds of bounds and attacks neither prove nor refute the
