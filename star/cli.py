@@ -325,7 +325,7 @@ def cmd_demo(a) -> int:
 
     def train_and_plot(run) -> int:
         _train(ns, run, cfg)
-        return cmd_plot(argparse.Namespace(runs=[a.out], out=None))
+        return cmd_plot(argparse.Namespace(runs=[a.out], out=None, variant=None))
     return _locked(a.out, train_and_plot)
 
 
