@@ -19,7 +19,6 @@ benchmarks/results/attack_mnist.json) with the commit.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -31,8 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import reach  # noqa: E402
-from bench_vnncomp import commit, data_dir  # noqa: E402
-from reach.files import atomic_write_text  # noqa: E402
+from bench_vnncomp import commit, data_dir, mnist_instances_problem, write_results  # noqa: E402
 from reach.vnnlib import read_vnnlib  # noqa: E402
 from verify.decide import load_model, recheck_counterexample  # noqa: E402
 
@@ -84,12 +82,9 @@ def main(argv=None) -> int:
         print("attack_mnist: --budget must be > 0 and --restarts, --steps, --threads >= 1", file=sys.stderr)
         return 2
     data = data_dir("mnist_fc")
-    missing = [i for i in args.instances if i.count("/") != 1
-               or not (data / "onnx" / f"mnist-net_{i.split('/')[0]}.onnx.gz").is_file()
-               or not (data / "vnnlib" / f"{i.split('/')[1]}.vnnlib.gz").is_file()]
-    if missing:
-        print(f"no such mnist_fc instance (MODEL/PROPERTY, e.g. 256x6/prop_5_0.05) in {data}: {', '.join(missing)}",
-              file=sys.stderr)
+    problem = mnist_instances_problem(data, args.instances)
+    if problem:
+        print(problem, file=sys.stderr)
         return 2
     torch.set_num_threads(args.threads)
     code_version, load0, rows = commit(), os.getloadavg(), []
@@ -102,15 +97,10 @@ def main(argv=None) -> int:
         rows.append(r)
         print(f"{inst:<22} {r['centre_margin']:>8.4f} {r['best_margin']:>8.4f} {str(r['sat']):>5} {r['rounds']:>6} "
               f"{r['seconds']:>8.1f}", flush=True)
-    load1 = os.getloadavg()
-    print(f"load average (1, 5, 15 min): start {tuple(round(x, 2) for x in load0)}, end "
-          f"{tuple(round(x, 2) for x in load1)}; {os.cpu_count()} CPUs; torch threads {args.threads}")
     out = Path(args.out or ROOT / "benchmarks" / "results" / "attack_mnist.json")
-    command = " ".join(["python3", "benchmarks/attack_mnist.py", *(argv if argv is not None else sys.argv[1:])])
-    atomic_write_text(out, json.dumps({"command": command, "commit": code_version, "budget": args.budget,
-                                       "restarts": args.restarts, "steps": args.steps, "torch_threads": args.threads,
-                                       "load_start": load0, "load_end": load1, "rows": rows}, indent=1) + "\n")
-    print(f"wrote {out}")
+    write_results(out, "attack_mnist.py", argv, load0, args.threads,
+                  {"commit": code_version, "budget": args.budget, "restarts": args.restarts, "steps": args.steps,
+                   "torch_threads": args.threads, "rows": rows})
     return 0
 
 

@@ -23,7 +23,6 @@ Prints a table and writes JSON (default benchmarks/results/relu_bab.json) with t
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -35,8 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import reach  # noqa: E402
-from bench_vnncomp import commit, data_dir  # noqa: E402
-from reach.files import atomic_write_text  # noqa: E402
+from bench_vnncomp import commit, data_dir, mnist_instances_problem, write_results  # noqa: E402
 from reach.bab import RELU_DOMAINS  # noqa: E402
 from reach.onnx import load_onnx  # noqa: E402
 from reach.vnnlib import read_vnnlib  # noqa: E402
@@ -77,11 +75,9 @@ def main(argv=None) -> int:
     if not (data / "onnx").is_dir():
         print(f"mnist_fc: no {data / 'onnx'} (set VNNCOMP2022_DIR)", file=sys.stderr)
         return 2
-    missing = [i for i in instances if i.count("/") != 1 or not (data / "onnx" / f"mnist-net_{i.split('/')[0]}.onnx.gz").is_file()
-               or not (data / "vnnlib" / f"{i.split('/')[1]}.vnnlib.gz").is_file()]
-    if missing:
-        print(f"no such mnist_fc instance (MODEL/PROPERTY, e.g. 256x4/prop_0_0.05) in {data}: {', '.join(missing)}",
-              file=sys.stderr)
+    problem = mnist_instances_problem(data, instances)
+    if problem:
+        print(problem, file=sys.stderr)
         return 2
     torch.set_num_threads(args.threads)
     code_version, load0, rows = commit(), os.getloadavg(), []
@@ -104,15 +100,9 @@ def main(argv=None) -> int:
                 rows.append(row)
                 print(f"{model + ' ' + prop:<22} {name:<10} {domain:<15} {r.verdict:<9} {row['subdomains']:>10} "
                       f"{row['seconds']:>8.2f} {row['closed']:>7.3f}", flush=True)
-    load1 = os.getloadavg()
-    print(f"load average (1, 5, 15 min): start {tuple(round(x, 2) for x in load0)}, end "
-          f"{tuple(round(x, 2) for x in load1)}; {os.cpu_count()} CPUs; torch threads {args.threads}")
     out = Path(args.out or ROOT / "benchmarks" / "results" / "relu_bab.json")
-    command = " ".join(["python3", "benchmarks/bench_relu_bab.py", *(argv if argv is not None else sys.argv[1:])])
-    atomic_write_text(out, json.dumps({"command": command, "commit": code_version, "timeout": args.timeout,
-                                       "torch_threads": args.threads, "load_start": load0, "load_end": load1,
-                                       "rows": rows}, indent=1) + "\n")
-    print(f"wrote {out}")
+    write_results(out, "bench_relu_bab.py", argv, load0, args.threads,
+                  {"commit": code_version, "timeout": args.timeout, "torch_threads": args.threads, "rows": rows})
     return 0
 
 

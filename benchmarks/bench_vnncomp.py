@@ -75,6 +75,30 @@ def commit() -> str:
     return r.stdout.strip() + ("+changes" if dirty else "")
 
 
+def mnist_instances_problem(data: Path, instances) -> str | None:
+    """None when every one of `instances` (MODEL/PROPERTY, e.g. 256x4/prop_0_0.05) is in
+    mnist_fc's folder `data`, else the error to print, naming those that are not: for the
+    scripts that take mnist_fc instances by name."""
+    missing = [i for i in instances if i.count("/") != 1
+               or not (data / "onnx" / f"mnist-net_{i.split('/')[0]}.onnx.gz").is_file()
+               or not (data / "vnnlib" / f"{i.split('/')[1]}.vnnlib.gz").is_file()]
+    if not missing:
+        return None
+    return f"no such mnist_fc instance (MODEL/PROPERTY, e.g. 256x4/prop_0_0.05) in {data}: {', '.join(missing)}"
+
+
+def write_results(out: Path, script: str, argv, load0, threads: int, fields: dict) -> None:
+    """Print the load averages since `load0`, then write `fields` as JSON to `out` (atomically),
+    after the command that made them and before `load_start` / `load_end`."""
+    load1 = os.getloadavg()
+    print(f"load average (1, 5, 15 min): start {tuple(round(x, 2) for x in load0)}, end "
+          f"{tuple(round(x, 2) for x in load1)}; {os.cpu_count()} CPUs; torch threads {threads}")
+    command = " ".join(["python3", f"benchmarks/{script}", *(argv if argv is not None else sys.argv[1:])])
+    atomic_write_text(out, json.dumps({"command": command, **fields, "load_start": load0, "load_end": load1},
+                                      indent=1) + "\n")
+    print(f"wrote {out}")
+
+
 # ---------------------------------------------------------------------------------------- checks
 class Judge:
     """onnxruntime on the original ONNX file, in a session of its own (default options), and the
