@@ -14,8 +14,9 @@ verify's time split between a proving and a falsifying run. Variants (keyword ar
 parent's hidden-layer bounds) and "plain" (optimise=20, optimise_hidden=0, warm_start=False,
 inherit_bounds=False: the search as it was before c975c1d, except that its choices now run in
 float32), "deeppoly scores" (scores="deeppoly": BaBSR's scores from DeepPoly's chain alone, not
-plus the optimised bound's over its unproved rows, the default) and "hidden 60" (optimise_hidden=60: three times the Adam steps
-of the hidden layers' bounds). Domains: those ReLU splitting takes (reach.bab.RELU_DOMAINS; default deeppoly-native,
+plus the optimised bound's over its unproved rows, the default), "hidden 60" (optimise_hidden=60: three times the Adam steps
+of the hidden layers' bounds) and "beta hidden" (beta_hidden=10, beta_every=5: every fifth level, each open
+subdomain's own hidden bounds with its split multipliers, reach.relu_bab.tighten_subdomains). Domains: those ReLU splitting takes (reach.bab.RELU_DOMAINS; default deeppoly-native,
 verify's default: its split-constrained bounds and branching scores in the C++ kernel).
 Prints a table and writes JSON (default benchmarks/results/relu_bab.json) with the commit.
 """
@@ -46,6 +47,7 @@ VARIANTS = {"shipped": {}, "no hidden": {"optimise_hidden": 0}, "cold": {"warm_s
             "deeppoly scores": {"scores": "deeppoly"}, "hidden 60": {"optimise_hidden": 60},
             "optimise 20": {"optimise": 20}, "optimise 10": {"optimise": 10},
             "optimise 80": {"optimise": 80}, "optimise 160": {"optimise": 160},
+            "beta hidden": {"beta_hidden": 10, "beta_every": 5},
             "float32": {"dtype": torch.float32}}
 
 

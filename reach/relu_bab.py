@@ -33,7 +33,11 @@ so one slope vector each) and intersected with what was known; later layers star
 tighter ones. Every subdomain lies in the box, so these bounds hold in each: from the next
 round on they are intersected into every subdomain's DeepPoly call beside its split
 constraints. (Measured on mnist_fc 256x4 at 0.05, prop 0: 404 unstable neurons at the root with
-DeepPoly, 204 after.)
+DeepPoly, 204 after.) Per subdomain (`beta_hidden` > 0, off by default: `tighten_subdomains`),
+the same for each open subdomain's own bounds, with beta-CROWN multipliers of its splits in
+each neuron's chain (so a layer's bounds see the half-spaces earlier splits cut out of the box),
+every `beta_every` levels, inherited by its children: on mnist_fc it proves many subdomains
+outright but costs several times a subdomain's bound (docs/reach.md).
 
 Branching: BaBSR's intercept score (Bunel et al., "Branch and bound for piecewise linear neural
 network verification", JMLR 2020): for an unstable neuron, the amount by which the intercept of
@@ -64,11 +68,12 @@ from __future__ import annotations
 
 import math
 import time
+from types import SimpleNamespace
 
 import torch
 
 from .box import Box
-from .crown import CHOICE, Adam, ascend_slopes, back, output_lower
+from .crown import CHOICE, Adam, ascend_slopes, back, clamp_slopes, output_lower
 from .domains.deeppoly import DeepPoly
 from .network import Affine, Network
 from .property import LinearProperty
@@ -151,6 +156,7 @@ def _bound(dom: DeepPoly, spec: Network, input_box: Box, phases: torch.Tensor, k
 
 # rounds of the ReLU search before the hidden layers' bounds are tightened (check_relu)
 HIDDEN_AFTER = 4
+RETIGHTEN_CHUNK = 32  # subdomains per tighten_subdomains call in the search (beta_hidden)
 
 def tighten_hidden(dom: DeepPoly, spec: Network, input_box: Box, layer_bounds, iters: int = 20, lr: float = 0.1,
                    deadline: float | None = None, chunk: int = 64, budget_bytes: int = 1 << 28):
@@ -210,6 +216,136 @@ def tighten_hidden(dom: DeepPoly, spec: Network, input_box: Box, layer_bounds, i
         u[0, rows] = torch.minimum(u[0, rows], -sound[k:])
         bounds[m] = (l, u)
     return [bounds[k] if layer.relu else None for k, layer in enumerate(spec.layers)]
+
+
+def tighten_subdomains(dom: DeepPoly, spec: Network, input_box: Box, phases: torch.Tensor, layer_bounds,
+                       iters: int = 10, lr: float = 0.1, deadline: float | None = None):
+    """Sound, tighter pre-activation bounds of the hidden layers of each subdomain `phases`
+    (B, H), its own (beta-CROWN's intermediate bounds): layer by layer from the second ReLU
+    layer on, the lower and upper bound of every neuron unstable and unsplit in a subdomain
+    gets that subdomain's lower slopes for the ReLUs before it (shared by its rows) and, per
+    row, multipliers of its split constraints, chosen by `iters` Adam steps on
+    `reach.crown.back` (each row's own bound), then recomputed soundly: one DeepPoly call per
+    layer on the network cut after it, the subdomains' earlier bounds given, their slopes as
+    `alpha` and multipliers as `lagrange` (`output_only`), intersected with what was known.
+    Later layers start from the tighter ones. The multipliers are what tighten_hidden lacks:
+    they let a layer's bounds see the half-spaces that the splits of earlier layers cut out of
+    the input box, not only the exact ReLUs they make. `layer_bounds`: a DeepPoly result's for
+    the subdomains (B, n_k) per layer, their constraints clamped in. Returns `given` for
+    DeepPoly.run: per ReLU layer (lower, upper) of shape (B, n_k), None elsewhere. Sound for any
+    slopes and multipliers (DeepPoly clamps the slopes to [0, 1] and keeps multipliers of the
+    sign the bounds allow), so the optimiser, which runs in CHOICE without rounding, decides
+    nothing; past `deadline` the layers left keep the bounds they had."""
+    B = phases.shape[0]
+    params = spec.params(CHOICE)
+    bounds = [(l.detach().double().clone(), u.detach().double().clone()) for l, u in layer_bounds]
+    phase = per_layer(phases, spec)
+    signs = [None if p_ is None else p_.to(CHOICE) for p_ in phase]
+    relu = [k for k, layer in enumerate(spec.layers) if layer.relu]
+    x_lo, x_hi = input_box.lower.to(CHOICE).expand(B, -1), input_box.upper.to(CHOICE).expand(B, -1)
+    box = Box(input_box.lower.expand(B, -1), input_box.upper.expand(B, -1), _check=False)
+    for m in relu[1:]:  # the first layer's bounds are one affine map of the box: nothing to choose
+        if deadline is not None and time.perf_counter() > deadline:
+            break
+        l, u = bounds[m]
+        todo = (l < 0) & (u > 0) & (phase[m] == 0)  # (B, n_m)
+        k = int(todo.sum(dim=1).max())
+        if k == 0:
+            continue
+        # per subdomain its own rows, padded to k (a padded slot repeats a row, weight 0)
+        order = torch.argsort(todo.to(torch.int8), dim=1, descending=True, stable=True)[:, :k]  # (B, k)
+        weight = torch.gather(todo, 1, order).to(CHOICE)
+        layer = spec.layers[m]
+        W, b = layer.W.to(CHOICE), layer.b.to(CHOICE)
+        Lam = torch.cat([W[order], -W[order]], dim=1)  # (B, 2k, n): lower bounds of z and of -z
+        const = torch.cat([b[order], -b[order]], dim=1)
+        weight = torch.cat([weight, weight], dim=1)
+        over = [(lo_.to(CHOICE), hi_.to(CHOICE)) for lo_, hi_ in bounds]
+        alpha = [((over[i][1] > -over[i][0]).to(CHOICE).clone().requires_grad_(True) if i < m and params[i].relu
+                  else None) for i in range(len(params))]
+        beta = [(torch.zeros(B, 2 * k, params[i].n_out, dtype=CHOICE).requires_grad_(True)
+                 if i < m and params[i].relu and bool((phase[i] != 0).any()) else None) for i in range(len(params))]
+        opt = Adam([a for a in alpha if a is not None] + [q for q in beta if q is not None], lr=lr)
+        for _ in range(iters):
+            if deadline is not None and time.perf_counter() > deadline:
+                break
+            with torch.enable_grad():
+                loss = -(back(params, m, Lam, const, x_lo, x_hi, over, alpha, beta, signs) * weight).sum()
+                opt.zero_grad()
+                loss.backward()
+            opt.step()
+            with torch.no_grad():
+                for a in alpha:
+                    if a is not None:
+                        a.copy_(clamp_slopes(a))
+                for q in beta:
+                    if q is not None:
+                        q.clamp_(min=0)
+        # the sound call: the rows unstable in any subdomain, each subdomain's multipliers of its
+        # own rows scattered there (0 for the rows it did not optimise)
+        rows = torch.nonzero(todo.any(dim=0)).squeeze(1)
+        n = rows.numel()
+        slot = torch.full((layer.W.shape[0],), -1, dtype=torch.long)
+        slot[rows] = torch.arange(n)
+        col = slot[order]  # (B, k): each optimised row's place among `rows`
+        lagrange = []
+        for i in range(m):
+            if beta[i] is None:
+                lagrange.append(None)
+                continue
+            mu = torch.zeros(B, 2 * n, params[i].n_out, dtype=torch.float64)
+            w = weight[:, :k].bool()
+            bi = beta[i].detach().double() * signs[i].double().unsqueeze(1)
+            bidx = torch.arange(B).unsqueeze(1).expand(B, k)
+            mu[bidx[w], col[w]] = bi[:, :k][w]
+            mu[bidx[w], n + col[w]] = bi[:, k:][w]
+            lagrange.append(mu)
+        cut = Network(spec.layers[:m] + [Affine(torch.cat([layer.W[rows], -layer.W[rows]]),
+                                                torch.cat([layer.b[rows], -layer.b[rows]]), False)])
+        given = [bounds[i] for i in range(m)] + [None]
+        slopes = [None if a is None else a.detach().double() for a in alpha[:m]] + [None]
+        with torch.no_grad():
+            out = dom.run(cut, box, given=given, alpha=slopes, lagrange=lagrange + [None], output_only=True)
+        sound = torch.where(out.extra["infeasible"].unsqueeze(1), -math.inf, out.output.lower.double())  # (B, 2n)
+        l, u = l.clone(), u.clone()
+        l[:, rows] = torch.maximum(l[:, rows], sound[:, :n])
+        u[:, rows] = torch.minimum(u[:, rows], -sound[:, n:])
+        bounds[m] = (l, u)
+    return [bounds[k] if layer.relu else None for k, layer in enumerate(spec.layers)]
+
+
+class _Bounds:
+    """What the search reads of a DeepPoly result: `layer_bounds`, `output.lower`, `extra`."""
+
+    def __init__(self, layer_bounds, lower, extra):
+        self.layer_bounds, self.extra, self.output = layer_bounds, extra, SimpleNamespace(lower=lower)
+
+
+def _retightened(dom: DeepPoly, spec: Network, input_box: Box, phases, res, lo, hi, score, todo, iters: int,
+                 deadline: float | None):
+    """The round's DeepPoly result with the subdomains `todo` (bool (B,)) bounded again over
+    hidden-layer bounds of their own (tighten_subdomains), RETIGHTEN_CHUNK at a time until
+    `deadline`: (result, flat lo, hi, scores, infeasible, how many were), the others' rows as
+    they were."""
+    layer_bounds = [(l.clone(), u.clone()) for l, u in res.layer_bounds]
+    lower, infeasible = res.output.lower.clone(), res.extra["infeasible"].clone()
+    lo, hi, score = lo.clone(), hi.clone(), score.clone()
+    idx = torch.nonzero(todo).squeeze(1)
+    done = 0
+    for c0 in range(0, idx.numel(), RETIGHTEN_CHUNK):  # in chunks: fewer rows each, and the clock checked between
+        if deadline is not None and time.perf_counter() > deadline:
+            break
+        rows = idx[c0:c0 + RETIGHTEN_CHUNK]
+        sub = [(l[rows], u[rows]) for l, u in res.layer_bounds]
+        tight = tighten_subdomains(dom, spec, input_box, phases[rows], sub, iters, deadline=deadline)
+        res2, lo2, hi2, score2 = _bound(dom, spec, input_box, phases[rows], tight)
+        for (l, u), (l2, u2) in zip(layer_bounds, res2.layer_bounds):
+            l[rows], u[rows] = l2.to(l.dtype), u2.to(u.dtype)
+        lower[rows] = res2.output.lower.to(lower.dtype)
+        infeasible[rows] = res2.extra["infeasible"]
+        lo[rows], hi[rows], score[rows] = lo2.to(lo.dtype), hi2.to(hi.dtype), score2.to(score.dtype)
+        done += rows.numel()
+    return _Bounds(layer_bounds, lower, {**res.extra, "infeasible": infeasible}), lo, hi, score, infeasible, done
 
 
 def _merge(given, known):
@@ -372,7 +508,8 @@ def _within(known, inherited, spec: Network):
 def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier, *, max_leaves: int,
                max_frontier: int | None, timeout: float | None, batch_size: int | None, t0: float,
                optimise: int = 40, optimise_hidden: int = 20, hidden_after: int = HIDDEN_AFTER, warm_start: bool = True,
-               inherit_bounds: bool = True, scores: str = "combined", **domain_options):
+               inherit_bounds: bool = True, scores: str = "combined", beta_hidden: int = 0, beta_every: int = 5,
+               **domain_options):
     """The ReLU-splitting search; `check` has validated the arguments. Returns (verdict,
     counterexample, output, stats). `optimise`: Adam steps of the output bound's slopes and
     multipliers per unproved subdomain; `optimise_hidden`: of the hidden layers' bounds
@@ -382,9 +519,17 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
     multipliers (the new split's multipliers at 0) instead of from DeepPoly's choice;
     `inherit_bounds`: each child's hidden-layer bounds are intersected with its parent's (sound:
     the child's inputs are a subset of the parent's), kept beside the frontier in float64;
-    `scores`: the branching scores, "combined" or "deeppoly" (SCORES; module docstring)."""
+    `scores`: the branching scores, "combined" or "deeppoly" (SCORES; module docstring);
+    `beta_hidden`: once the hidden layers' bounds are tightened over the box, every subdomain
+    the first DeepPoly call leaves unproved gets hidden-layer bounds of its own from this many
+    Adam steps (tighten_subdomains: slopes and split multipliers per subdomain) and is bounded
+    again with them, before the optimised bound, if its number of splits is a multiple of
+    `beta_every` (its children inherit the bounds); 0: off, the default (docs/reach.md,
+    "Hidden bounds of each subdomain, with its split multipliers")."""
     if scores not in SCORES:
         raise ValueError(f"check: unknown branching scores {scores!r}; choose one of {', '.join(SCORES)}")
+    if beta_hidden < 0 or beta_every < 1:
+        raise ValueError(f"check: beta_hidden must be >= 0 and beta_every >= 1, got {beta_hidden} and {beta_every}")
     spec = network.with_spec(prop.C)
     dom = DeepPoly(sound=True, dtype=domain_options.pop("dtype", torch.float64), **domain_options)
     H = sum(hidden_widths(network))
@@ -421,6 +566,14 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
         stats["domain_boxes"] += phases.shape[0]
         infeasible = res.extra["infeasible"]
         proved = infeasible | prop.proved_by(res.output.lower)
+        again = ~proved & ((phases != 0).sum(dim=1) % beta_every == 0)
+        if beta_hidden > 0 and known is not None and bool(again.any()):
+            res, lo, hi, score, infeasible, n_again = _retightened(dom, spec, input_box, phases, res, lo, hi, score,
+                                                                   again, beta_hidden,
+                                                                   None if timeout is None else t0 + timeout)
+            stats["domain_calls"] += 1
+            stats["retightened"] = stats.get("retightened", 0) + n_again
+            proved = infeasible | prop.proved_by(res.output.lower)
         if optimise > 0 and not bool(proved.all()):  # alpha/beta-optimised bounds for the others
             todo = ~proved
             sub = _subresult(res, todo)

@@ -10,7 +10,7 @@ from hypothesis import given, settings, strategies as st
 import reach
 from reach import Box, LinearProperty
 from reach.domains.deeppoly import DeepPoly
-from reach.relu_bab import hidden_widths, split_given, tighten_hidden
+from reach.relu_bab import hidden_widths, split_given, tighten_hidden, tighten_subdomains
 from reach.network import Affine, Network
 from reach.testing import check_sound, network_and_box, random_network
 from tests.profiles import examples
@@ -27,11 +27,12 @@ CASES = [([3, 8, 8, 1], 0.5), ([5, 12, 12, 1], 0.3), ([6, 16, 8, 8, 1], 0.25), (
 
 # the search's options: as shipped, and each of its bound improvements switched off
 OPTIONS = [{}, {"hidden_after": 1}, {"warm_start": False}, {"optimise_hidden": 0}, {"inherit_bounds": False},
-           {"optimise": 0, "optimise_hidden": 0, "inherit_bounds": False}, {"scores": "deeppoly"}]
+           {"optimise": 0, "optimise_hidden": 0, "inherit_bounds": False}, {"scores": "deeppoly"},
+           {"beta_hidden": 10, "beta_every": 1, "hidden_after": 1}]
 
 
 @pytest.mark.parametrize("options", OPTIONS, ids=["default", "hidden-first", "cold", "no-hidden", "no-inherit", "plain",
-                                                  "deeppoly-scores"])
+                                                  "deeppoly-scores", "beta-hidden"])
 @pytest.mark.parametrize("widths,radius", CASES)
 def test_relu_bab_agrees_with_the_exact_reference(widths, radius, options):
     net = random_network(widths, seed=sum(widths))
@@ -242,7 +243,7 @@ def test_tightened_hidden_bounds_do_not_depend_on_the_memory_budget():
             torch.testing.assert_close(a[1], b[1], rtol=1e-5, atol=1e-6)
 
 
-def _search_misses(monkeypatch, within=None):
+def _search_misses(monkeypatch, within=None, **options):
     """Runs a real ReLU search (`check(split="relu")`, inherited bounds on) while recording every
     subdomain's hidden-layer bounds as `_bound` returns them (its split constraints, the bounds it
     inherited and tighten_hidden's); then counts the (subdomain, point) pairs where a sampled
@@ -262,7 +263,7 @@ def _search_misses(monkeypatch, within=None):
     monkeypatch.setattr(relu_bab, "_bound", recording)
     if within is not None:
         monkeypatch.setattr(relu_bab, "_within", within)
-    reach.check(net, box, prop, split="relu", max_leaves=300)
+    reach.check(net, box, prop, split="relu", max_leaves=300, **options)
     corners = torch.cartesian_prod(*[torch.stack([box.lower[i], box.upper[i]]) for i in range(box.dim)])
     x = torch.cat([box.sample(4000, torch.Generator().manual_seed(0)).reshape(-1, box.dim), corners])
     misses, depth = 0, 0
@@ -280,6 +281,14 @@ def _search_misses(monkeypatch, within=None):
 def test_inherited_bounds_hold_in_every_subdomain_of_a_real_search(monkeypatch):
     misses, subdomains, depth = _search_misses(monkeypatch)
     assert subdomains > 20 and depth >= 3, (subdomains, depth)  # the search went deep enough to inherit
+    assert misses == 0, misses
+
+
+def test_retightened_subdomain_bounds_hold_in_every_subdomain_of_a_real_search(monkeypatch):
+    """The same, with each subdomain's own hidden bounds (beta_hidden) from the first rounds on:
+    every bound `_bound` returned, the retightened subdomains' included, holds."""
+    misses, subdomains, depth = _search_misses(monkeypatch, beta_hidden=10, beta_every=1, hidden_after=1)
+    assert subdomains > 20 and depth >= 3, (subdomains, depth)
     assert misses == 0, misses
 
 
@@ -359,3 +368,101 @@ def test_unknown_branching_scores_are_refused():
     box = Box(torch.zeros(3, dtype=torch.float64), torch.ones(3, dtype=torch.float64))
     with pytest.raises(ValueError, match="branching scores 'fsb'"):
         reach.check(net, box, _at_most(net, box, 0.0), split="relu", scores="fsb")
+
+
+def _subdomains(net, box, z, gen, B):
+    """B phase vectors (B, H), each the phases of one sampled point (a row of z) on a random
+    half of the neurons, so that each subdomain holds at least that point (as float64 evaluates it)."""
+    H = z.shape[1]
+    pick = torch.randint(0, z.shape[0], (B,), generator=gen)
+    fixed = torch.rand(B, H, generator=gen) < 0.5
+    return torch.where(fixed, torch.where(z[pick] >= 0, 1, -1), 0).to(torch.int8)
+
+
+def _subdomain_bounds_problem(case, seed, dtype, native, tighten=tighten_subdomains):
+    """None if `tighten`'s bounds (tighten_subdomains' signature) of three random subdomains lie
+    within their DeepPoly bounds and contain the pre-activations of every sampled point and box
+    vertex that satisfies a subdomain's splits, in float32 and float64 evaluation; else what
+    went wrong."""
+    net, box = case
+    gen = torch.Generator().manual_seed(seed)
+    corners = torch.cartesian_prod(*[torch.stack([box.lower[i], box.upper[i]]) for i in range(box.dim)])
+    x = torch.cat([box.sample(1024, gen).reshape(-1, box.dim), corners.reshape(-1, box.dim)])
+    phases = _subdomains(net, box, _pre_activations(net, x)[0], gen, 3)
+    B = phases.shape[0]
+    dom = DeepPoly(dtype=dtype, native=native)
+    many = Box(box.lower.expand(B, -1), box.upper.expand(B, -1), _check=False)
+    res = dom.run(net, many, given=split_given(net, phases, dtype))
+    tight = tighten(dom, net, box, phases, res.layer_bounds, iters=5)
+    relu = [k for k, layer in enumerate(net.layers) if layer.relu]
+    if [k for k, b in enumerate(tight) if b is not None] != relu:
+        return "bounds for other layers than the ReLU layers"
+    lo = torch.cat([tight[k][0] for k in relu], dim=1)
+    hi = torch.cat([tight[k][1] for k in relu], dim=1)
+    if not bool((lo >= torch.cat([res.layer_bounds[k][0] for k in relu], dim=1).double()).all()
+                & (hi <= torch.cat([res.layer_bounds[k][1] for k in relu], dim=1).double()).all()):
+        return "bounds outside DeepPoly's"
+    infeasible = res.extra["infeasible"]
+    for ev in (torch.float64, torch.float32):
+        z = _pre_activations(net, x.to(ev))[0].double()  # (M, H)
+        p = phases.unsqueeze(1)
+        sat = (((z >= 0) | (p != 1)) & ((z <= 0) | (p != -1))).all(dim=-1) & ~infeasible.unsqueeze(1)  # (B, M)
+        out = ((z < lo.unsqueeze(1)) | (z > hi.unsqueeze(1))).any(dim=-1)
+        if bool((sat & out).any()):
+            return f"{int((sat & out).sum())} (subdomain, point) pairs outside the bounds ({ev})"
+    return None
+
+
+@settings(max_examples=examples(40))
+@given(network_and_box(min_depth=3, max_depth=5, max_width=16, max_input_dim=6), st.integers(0, 2**31 - 1),
+       st.sampled_from([torch.float64, torch.float32]), st.booleans())
+def test_subdomain_hidden_bounds_contain_every_point_that_satisfies_the_splits(case, seed, dtype, native):
+    """tighten_subdomains' bounds (slopes and split multipliers per subdomain), with the torch
+    code and with the kernel's first call (`native`)."""
+    problem = _subdomain_bounds_problem(case, seed, dtype, native)
+    assert problem is None, problem
+
+
+def test_a_planted_over_tight_subdomain_bound_is_caught():
+    """tighten_subdomains' bounds narrowed by a quarter of their width on each side: the check
+    above finds the points they leave out on most of 20 random cases."""
+    def narrowed(*args, **kwargs):
+        out = tighten_subdomains(*args, **kwargs)
+        return [None if b is None else (b[0] + 0.25 * (b[1] - b[0]), b[1] - 0.25 * (b[1] - b[0])) for b in out]
+
+    caught = 0
+    for k in range(20):
+        net = random_network([4, 12, 12, 12, 1], seed=k)
+        c = torch.from_numpy(np.random.default_rng(k).standard_normal(4))
+        case = (net, Box(c - 0.5, c + 0.5))
+        assert _subdomain_bounds_problem(case, k, torch.float64, False) is None
+        caught += _subdomain_bounds_problem(case, k, torch.float64, False, narrowed) is not None
+    assert caught >= 10, caught
+
+
+def test_split_multipliers_tighten_a_subdomains_hidden_bounds():
+    """On a network whose first layer's neurons are all fixed, the subdomains' own bounds of the
+    later layers come out narrower than their DeepPoly bounds (which already make those ReLUs
+    exact): what the optimised slopes and the multipliers add. The test fails if
+    tighten_subdomains returns what it was given."""
+    net = random_network([6, 24, 24, 24, 1], seed=3)
+    box = Box(torch.full((6,), -0.5, dtype=torch.float64), torch.full((6,), 0.5, dtype=torch.float64))
+    x = box.sample(256, torch.Generator().manual_seed(0)).reshape(-1, 6)
+    z = _pre_activations(net, x)[0]
+    phases = torch.zeros(4, z.shape[1], dtype=torch.int8)
+    phases[:, :24] = torch.where(z[:4, :24] >= 0, 1, -1).to(torch.int8)  # every first-layer neuron fixed
+    dom = DeepPoly()
+    many = Box(box.lower.expand(4, -1), box.upper.expand(4, -1), _check=False)
+    res = dom.run(net, many, given=split_given(net, phases))
+    tight = tighten_subdomains(dom, net, box, phases, res.layer_bounds, iters=30)
+    width = lambda b: float((b[1] - b[0]).sum())  # noqa: E731
+    assert width(tight[2]) < 0.95 * width(res.layer_bounds[2]), (width(tight[2]), width(res.layer_bounds[2]))
+    assert width(tight[0]) == width(res.layer_bounds[0])  # the first layer's are left as they are
+
+
+def test_bad_subdomain_tightening_options_are_refused():
+    net, box, prop = _needs_relu_splits()
+    with pytest.raises(ValueError, match="beta_hidden must be >= 0 and beta_every >= 1"):
+        reach.check(net, box, prop, split="relu", beta_hidden=-1)
+    with pytest.raises(ValueError, match="got 10 and 0"):
+        reach.check(net, box, prop, split="relu", beta_hidden=10, beta_every=0)
