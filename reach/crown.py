@@ -80,11 +80,13 @@ class Adam:
         torch._foreach_addcdiv_(self.params, self.m, denom, -self.lr / (1 - self.b1 ** self.t))
 
 
-def ascend_slopes(alpha: list, bound, iters: int, lr: float, deadline: float | None = None) -> None:
+def ascend_slopes(alpha: list, bound, iters: int, lr: float, deadline: float | None = None,
+                  multipliers: list = ()) -> None:
     """`iters` Adam steps (learning rate `lr`) raising `bound()`, summed, in the slopes `alpha`
-    (tensors that require grad, or None), each step followed by `clamp_slopes`; fewer if the
-    perf_counter clock passes `deadline`. Works in place on `alpha`."""
-    opt = Adam([a for a in alpha if a is not None], lr=lr)
+    (tensors that require grad, or None) and the split `multipliers` (the same, kept >= 0), each
+    step followed by `clamp_slopes`; fewer if the perf_counter clock passes `deadline`. Works in
+    place on both."""
+    opt = Adam([a for a in alpha if a is not None] + [q for q in multipliers if q is not None], lr=lr)
     for _ in range(iters):
         if deadline is not None and time.perf_counter() > deadline:
             break
@@ -97,6 +99,9 @@ def ascend_slopes(alpha: list, bound, iters: int, lr: float, deadline: float | N
             for a in alpha:
                 if a is not None:
                     a.copy_(clamp_slopes(a))
+            for q in multipliers:
+                if q is not None:
+                    q.clamp_(min=0)
 
 
 def back(params, m: int, Lam, const, x_lo, x_hi, bounds, alpha, beta=None, signs=None, minimisers=False,

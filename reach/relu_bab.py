@@ -73,7 +73,7 @@ from types import SimpleNamespace
 import torch
 
 from .box import Box
-from .crown import CHOICE, Adam, ascend_slopes, back, clamp_slopes, output_lower
+from .crown import CHOICE, Adam, ascend_slopes, back, output_lower
 from .domains.deeppoly import DeepPoly
 from .network import Affine, Network
 from .property import LinearProperty
@@ -265,22 +265,8 @@ def tighten_subdomains(dom: DeepPoly, spec: Network, input_box: Box, phases: tor
                   else None) for i in range(len(params))]
         beta = [(torch.zeros(B, 2 * k, params[i].n_out, dtype=CHOICE).requires_grad_(True)
                  if i < m and params[i].relu and bool((phase[i] != 0).any()) else None) for i in range(len(params))]
-        opt = Adam([a for a in alpha if a is not None] + [q for q in beta if q is not None], lr=lr)
-        for _ in range(iters):
-            if deadline is not None and time.perf_counter() > deadline:
-                break
-            with torch.enable_grad():
-                loss = -(back(params, m, Lam, const, x_lo, x_hi, over, alpha, beta, signs) * weight).sum()
-                opt.zero_grad()
-                loss.backward()
-            opt.step()
-            with torch.no_grad():
-                for a in alpha:
-                    if a is not None:
-                        a.copy_(clamp_slopes(a))
-                for q in beta:
-                    if q is not None:
-                        q.clamp_(min=0)
+        ascend_slopes(alpha, lambda: back(params, m, Lam, const, x_lo, x_hi, over, alpha, beta, signs) * weight,
+                      iters, lr, deadline, multipliers=beta)
         # the sound call: the rows unstable in any subdomain, each subdomain's multipliers of its
         # own rows scattered there (0 for the rows it did not optimise)
         rows = torch.nonzero(todo.any(dim=0)).squeeze(1)
@@ -314,13 +300,6 @@ def tighten_subdomains(dom: DeepPoly, spec: Network, input_box: Box, phases: tor
     return [bounds[k] if layer.relu else None for k, layer in enumerate(spec.layers)]
 
 
-class _Bounds:
-    """What the search reads of a DeepPoly result: `layer_bounds`, `output.lower`, `extra`."""
-
-    def __init__(self, layer_bounds, lower, extra):
-        self.layer_bounds, self.extra, self.output = layer_bounds, extra, SimpleNamespace(lower=lower)
-
-
 def _retightened(dom: DeepPoly, spec: Network, input_box: Box, phases, res, lo, hi, score, todo, iters: int,
                  deadline: float | None):
     """The round's DeepPoly result with the subdomains `todo` (bool (B,)) bounded again over
@@ -345,7 +324,9 @@ def _retightened(dom: DeepPoly, spec: Network, input_box: Box, phases, res, lo, 
         infeasible[rows] = res2.extra["infeasible"]
         lo[rows], hi[rows], score[rows] = lo2.to(lo.dtype), hi2.to(hi.dtype), score2.to(score.dtype)
         done += rows.numel()
-    return _Bounds(layer_bounds, lower, {**res.extra, "infeasible": infeasible}), lo, hi, score, infeasible, done
+    merged = SimpleNamespace(layer_bounds=layer_bounds, output=SimpleNamespace(lower=lower),
+                             extra={**res.extra, "infeasible": infeasible})  # what the search reads of a result
+    return merged, lo, hi, score, infeasible, done
 
 
 def _merge(given, known):
@@ -566,8 +547,10 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
         stats["domain_boxes"] += phases.shape[0]
         infeasible = res.extra["infeasible"]
         proved = infeasible | prop.proved_by(res.output.lower)
-        again = ~proved & ((phases != 0).sum(dim=1) % beta_every == 0)
-        if beta_hidden > 0 and known is not None and bool(again.any()):
+        again = None
+        if beta_hidden > 0 and known is not None:
+            again = ~proved & ((phases != 0).sum(dim=1) % beta_every == 0)
+        if again is not None and bool(again.any()):
             res, lo, hi, score, infeasible, n_again = _retightened(dom, spec, input_box, phases, res, lo, hi, score,
                                                                    again, beta_hidden,
                                                                    None if timeout is None else t0 + timeout)
