@@ -1,0 +1,71 @@
+"""`benchmarks/mnist_layer_oracle.py`: its attacked ranges are values inputs reach (inside the
+exact range the MILP reference computes, and nearly all of it on small networks), and its probe
+calls a neuron stable only where the exact range says so."""
+import importlib.util
+from pathlib import Path
+
+import pytest
+import torch
+
+from reach import Box, LinearProperty
+from reach.exact import exact_bounds
+from reach.network import Affine, Network
+from reach.testing import random_network
+
+pytest.importorskip("scipy")
+REPO = Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("mnist_layer_oracle", REPO / "benchmarks" / "mnist_layer_oracle.py")
+bench = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(bench)
+
+ATTACK = {"points": 2000, "starts": 2, "steps": 30}
+
+
+def _case(seed):
+    net = random_network([5, 12, 12, 12, 3], seed=seed)
+    c = torch.randn(5, dtype=torch.float64, generator=torch.Generator().manual_seed(seed))
+    row = torch.tensor([[1.0, -1.0, 0.0]], dtype=torch.float64)
+    prop = LinearProperty([(row, torch.zeros(1, dtype=torch.float64))])
+    return net, Box(c - 0.6, c + 0.6), prop
+
+
+def _exact_pre(net, box, k):
+    """The exact range of layer k's pre-activations (the MILP reference on the network cut there)."""
+    layer = net.layers[k]
+    return exact_bounds(Network(net.layers[:k] + [Affine(layer.W, layer.b, False)]), box, bigm="deeppoly")
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_attacked_ranges_are_reached_values_close_to_the_exact_range(seed):
+    net, box, prop = _case(seed)
+    res = bench.layers_and_oracle(net, box, prop, iters=5, **ATTACK)
+    assert [r["hidden_layer"] for r in res["layers"]] == [0, 1, 2] and len(res["oracle"]) == 2
+    for k in res["relu"]:
+        lo, hi = bench.attacked_ranges(net, box, k, **ATTACK)
+        ex = _exact_pre(net, box, k)
+        assert bool((lo >= ex.lower - 1e-7).all() & (hi <= ex.upper + 1e-7).all()), k  # reached: never beyond
+        share = (hi - lo) / (ex.upper - ex.lower).clamp(min=1e-12)
+        assert float(share.median()) > 0.95, (k, share)  # and nearly all of it
+        t_lo, t_hi = res["known"][k][0][0], res["known"][k][1][0]  # the sound bounds enclose them
+        assert bool((t_lo <= ex.lower + 1e-7).all() & (t_hi >= ex.upper - 1e-7).all())
+
+
+def test_the_probe_proves_a_sign_only_where_the_exact_range_has_it():
+    proved = 0
+    for seed in range(4):
+        net, box, prop = _case(seed)
+        res = bench.layers_and_oracle(net, box, prop, iters=5, **ATTACK)
+        k = res["relu"][1]
+        p = bench.stability_probe(net, box, k, res["ranges"][k], res["known"][k], count=5, timeout=5.0)
+        ex = _exact_pre(net, box, k)
+        for r in p["neurons"]:
+            if r["verdict"] == "holds":
+                proved += 1
+                j = r["neuron"]
+                assert float(ex.upper[j]) <= 1e-9 if r["phase"] == "inactive" else float(ex.lower[j]) >= -1e-9
+    assert proved >= 1, proved
+
+
+def test_an_unknown_instance_is_named_and_exits_2(capsys):
+    assert bench.main(["256x6/no_such_prop"]) == 2
+    assert "256x6/no_such_prop" in capsys.readouterr().err
