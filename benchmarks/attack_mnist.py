@@ -19,7 +19,6 @@ benchmarks/results/attack_mnist.json) with the commit.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from pathlib import Path
@@ -30,7 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import reach  # noqa: E402
-from bench_vnncomp import commit, data_dir, mnist_instances_problem, write_results  # noqa: E402
+from bench_vnncomp import start_mnist, write_results  # noqa: E402
 from reach.vnnlib import read_vnnlib  # noqa: E402
 from verify.decide import load_model, recheck_counterexample  # noqa: E402
 
@@ -81,13 +80,10 @@ def main(argv=None) -> int:
     if args.budget <= 0 or args.restarts < 1 or args.steps < 1 or args.threads < 1:
         print("attack_mnist: --budget must be > 0 and --restarts, --steps, --threads >= 1", file=sys.stderr)
         return 2
-    data = data_dir("mnist_fc")
-    problem = mnist_instances_problem(data, args.instances)
-    if problem:
-        print(problem, file=sys.stderr)
+    started = start_mnist(args.instances, args.threads)
+    if started is None:
         return 2
-    torch.set_num_threads(args.threads)
-    code_version, load0, rows = commit(), os.getloadavg(), []
+    (data, code_version, load0), rows = started, []
     print(f"{'instance':<22} {'centre':>8} {'best':>8} {'sat':>5} {'rounds':>6} {'seconds':>8}")
     for inst in args.instances:
         model_name, prop = inst.split("/")

@@ -24,7 +24,6 @@ Prints a table and writes JSON (default benchmarks/results/relu_bab.json) with t
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from pathlib import Path
@@ -35,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import reach  # noqa: E402
-from bench_vnncomp import commit, data_dir, mnist_instances_problem, write_results  # noqa: E402
+from bench_vnncomp import start_mnist, write_results  # noqa: E402
 from reach.bab import RELU_DOMAINS  # noqa: E402
 from reach.onnx import load_onnx  # noqa: E402
 from reach.vnnlib import read_vnnlib  # noqa: E402
@@ -73,16 +72,10 @@ def main(argv=None) -> int:
     if args.timeout <= 0 or args.threads < 1:
         print(f"--timeout must be > 0 and --threads >= 1, got {args.timeout} and {args.threads}", file=sys.stderr)
         return 2
-    data = data_dir("mnist_fc")
-    if not (data / "onnx").is_dir():
-        print(f"mnist_fc: no {data / 'onnx'} (set VNNCOMP2022_DIR)", file=sys.stderr)
+    started = start_mnist(instances, args.threads)
+    if started is None:
         return 2
-    problem = mnist_instances_problem(data, instances)
-    if problem:
-        print(problem, file=sys.stderr)
-        return 2
-    torch.set_num_threads(args.threads)
-    code_version, load0, rows = commit(), os.getloadavg(), []
+    (data, code_version, load0), rows = started, []
     print(f"{'instance':<22} {'variant':<10} {'domain':<15} {'verdict':<9} {'subdomains':>10} {'seconds':>8} {'closed':>7}")
     for model, prop in (i.split("/") for i in instances):
         net = load_onnx(data / "onnx" / f"mnist-net_{model}.onnx.gz")

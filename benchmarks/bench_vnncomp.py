@@ -87,6 +87,20 @@ def mnist_instances_problem(data: Path, instances) -> str | None:
     return f"no such mnist_fc instance (MODEL/PROPERTY, e.g. 256x4/prop_0_0.05) in {data}: {', '.join(missing)}"
 
 
+def start_mnist(instances, threads: int):
+    """For a script that takes mnist_fc instances by name: torch's threads set, then (the
+    mnist_fc folder, the commit, the load averages now); None, the problem printed to stderr,
+    when the folder or one of `instances` is not there."""
+    data = data_dir("mnist_fc")
+    problem = (f"mnist_fc: no {data / 'onnx'} (set VNNCOMP2022_DIR)" if not (data / "onnx").is_dir()
+               else mnist_instances_problem(data, instances))
+    if problem:
+        print(problem, file=sys.stderr)
+        return None
+    torch.set_num_threads(threads)
+    return data, commit(), os.getloadavg()
+
+
 def write_results(out: Path, script: str, argv, load0, threads: int, fields: dict) -> None:
     """Print the load averages since `load0`, then write `fields` as JSON to `out` (atomically),
     after the command that made them and before `load_start` / `load_end`."""

@@ -23,7 +23,6 @@ benchmarks/results/mnist_layer_oracle.json) with the commit. Data from $VNNCOMP2
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from pathlib import Path
@@ -34,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import reach  # noqa: E402
-from bench_vnncomp import commit, data_dir, mnist_instances_problem, write_results  # noqa: E402
+from bench_vnncomp import start_mnist, write_results  # noqa: E402
 from reach.domains.deeppoly import DeepPoly  # noqa: E402
 from reach.network import Affine, Network  # noqa: E402
 from reach.onnx import load_onnx  # noqa: E402
@@ -148,13 +147,10 @@ def main(argv=None) -> int:
     if args.probe < 0 or args.probe_timeout <= 0 or args.threads < 1:
         print("mnist_layer_oracle: --probe must be >= 0, --probe-timeout > 0 and --threads >= 1", file=sys.stderr)
         return 2
-    data = data_dir("mnist_fc")
-    problem = mnist_instances_problem(data, args.instances)
-    if problem:
-        print(problem, file=sys.stderr)
+    started = start_mnist(args.instances, args.threads)
+    if started is None:
         return 2
-    torch.set_num_threads(args.threads)
-    code_version, load0, out_rows = commit(), os.getloadavg(), []
+    (data, code_version, load0), out_rows = started, []
     for inst in args.instances:
         model_name, prop_name = inst.split("/")
         net = load_onnx(data / "onnx" / f"mnist-net_{model_name}.onnx.gz")
