@@ -92,8 +92,8 @@ def start_mnist(instances, threads: int):
     mnist_fc folder, the commit, the load averages now); None, the problem printed to stderr,
     when the folder or one of `instances` is not there."""
     data = data_dir("mnist_fc")
-    problem = (f"mnist_fc: no {data / 'onnx'} (set VNNCOMP2022_DIR)" if not (data / "onnx").is_dir()
-               else mnist_instances_problem(data, instances))
+    problem = (f"mnist_fc: no {data / 'onnx'} (set VNNCOMP2022_DIR), so no instance {', '.join(instances)}"
+               if not (data / "onnx").is_dir() else mnist_instances_problem(data, instances))
     if problem:
         print(problem, file=sys.stderr)
         return None

@@ -66,6 +66,10 @@ def test_the_probe_proves_a_sign_only_where_the_exact_range_has_it():
     assert proved >= 1, proved
 
 
-def test_an_unknown_instance_is_named_and_exits_2(capsys):
+def test_an_unknown_instance_is_named_and_exits_2(capsys, monkeypatch, tmp_path):
     assert bench.main(["256x6/no_such_prop"]) == 2
     assert "256x6/no_such_prop" in capsys.readouterr().err
+    monkeypatch.setenv("VNNCOMP2022_DIR", str(tmp_path))  # no mnist_fc folder at all: named with the instance
+    assert bench.main(["256x6/prop_5_0.05"]) == 2
+    err = capsys.readouterr().err
+    assert str(tmp_path) in err and "256x6/prop_5_0.05" in err and "VNNCOMP2022_DIR" in err
