@@ -41,12 +41,10 @@ from reach.relu_bab import tighten_hidden  # noqa: E402
 from reach.vnnlib import read_vnnlib  # noqa: E402
 
 
-def _pre(net: Network, x: torch.Tensor, k: int) -> torch.Tensor:
-    """Layer k's pre-activations at the points x (N, n), float64."""
-    h = x
-    for layer in net.layers[:k]:
-        h = (h @ layer.W.double().T + layer.b.double()).clamp(min=0)
-    return h @ net.layers[k].W.double().T + net.layers[k].b.double()
+def cut_after(net: Network, k: int, rows=slice(None)) -> Network:
+    """The network whose outputs are layer k's pre-activations (those of `rows`)."""
+    layer = net.layers[k]
+    return Network(net.layers[:k] + [Affine(layer.W[rows], layer.b[rows], False)])
 
 
 def attacked_ranges(net: Network, box: reach.Box, k: int, points: int = 20_000, starts: int = 4, steps: int = 60,
@@ -60,7 +58,8 @@ def attacked_ranges(net: Network, box: reach.Box, k: int, points: int = 20_000, 
     half = points // 2
     x = torch.cat([lo_b + torch.rand(half, lo_b.numel(), generator=g, dtype=torch.float64) * (hi_b - lo_b),
                    torch.where(torch.rand(points - half, lo_b.numel(), generator=g) < 0.5, lo_b, hi_b)])
-    z = _pre(net, x, k)
+    pre = cut_after(net, k).to_torch(torch.float64).requires_grad_(False)
+    z = pre(x)
     low, high = z.min(0).values, z.max(0).values
     n = z.shape[1]
     for sign in (1.0, -1.0):
@@ -70,12 +69,12 @@ def attacked_ranges(net: Network, box: reach.Box, k: int, points: int = 20_000, 
             step = (hi_b - lo_b) / 4
             for _ in range(steps):
                 x0.requires_grad_(True)
-                zz = _pre(net, x0, k).diagonal()  # neuron j at its own point j
+                zz = pre(x0).diagonal()  # neuron j at its own point j
                 (grad,) = torch.autograd.grad((sign * zz).sum(), x0)
                 with torch.no_grad():
                     x0 = torch.minimum(torch.maximum(x0 + step * grad.sign(), lo_b), hi_b)
                     step = step * 0.93
-                    zz = _pre(net, x0, k).diagonal()
+                    zz = pre(x0).diagonal()
                     low, high = torch.minimum(low, zz), torch.maximum(high, zz)
     return low, high
 
@@ -121,9 +120,9 @@ def stability_probe(net: Network, box: reach.Box, k: int, ranges, known, count: 
     a_lo, a_hi = ranges
     t_lo, t_hi = known[0][0], known[1][0]
     cand = [j for j in range(a_lo.numel()) if t_lo[j] < 0 < t_hi[j] and not a_lo[j] < 0 < a_hi[j]]
-    layer, results = net.layers[k], []
+    results = []
     for j in cand[:count]:
-        cut = Network(net.layers[:k] + [Affine(layer.W[j:j + 1], layer.b[j:j + 1], False)])
+        cut = cut_after(net, k, slice(j, j + 1))
         inactive = bool(a_hi[j] <= 0)  # then z >= 0 is the unsafe side, else z <= 0
         unsafe = reach.LinearProperty([(torch.tensor([[-1.0 if inactive else 1.0]], dtype=torch.float64),
                                         torch.zeros(1, dtype=torch.float64))])

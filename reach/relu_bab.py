@@ -275,14 +275,14 @@ def tighten_subdomains(dom: DeepPoly, spec: Network, input_box: Box, phases: tor
         slot[rows] = torch.arange(n)
         col = slot[order]  # (B, k): each optimised row's place among `rows`
         lagrange = []
+        w = weight[:, :k].bool()  # the optimised (subdomain, row) slots
+        bidx = torch.arange(B).unsqueeze(1).expand(B, k)
         for i in range(m):
             if beta[i] is None:
                 lagrange.append(None)
                 continue
             mu = torch.zeros(B, 2 * n, params[i].n_out, dtype=torch.float64)
-            w = weight[:, :k].bool()
             bi = beta[i].detach().double() * signs[i].double().unsqueeze(1)
-            bidx = torch.arange(B).unsqueeze(1).expand(B, k)
             mu[bidx[w], col[w]] = bi[:, :k][w]
             mu[bidx[w], n + col[w]] = bi[:, k:][w]
             lagrange.append(mu)
@@ -547,7 +547,7 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
         stats["domain_boxes"] += phases.shape[0]
         infeasible = res.extra["infeasible"]
         proved = infeasible | prop.proved_by(res.output.lower)
-        again = None
+        again = None  # the unproved subdomains whose hidden bounds are retightened this round
         if beta_hidden > 0 and known is not None:
             again = ~proved & ((phases != 0).sum(dim=1) % beta_every == 0)
         if again is not None and bool(again.any()):

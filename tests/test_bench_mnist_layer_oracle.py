@@ -9,7 +9,6 @@ import torch
 
 from reach import Box, LinearProperty
 from reach.exact import exact_bounds
-from reach.network import Affine, Network
 from reach.testing import random_network
 
 pytest.importorskip("scipy")
@@ -31,8 +30,7 @@ def _case(seed):
 
 def _exact_pre(net, box, k):
     """The exact range of layer k's pre-activations (the MILP reference on the network cut there)."""
-    layer = net.layers[k]
-    return exact_bounds(Network(net.layers[:k] + [Affine(layer.W, layer.b, False)]), box, bigm="deeppoly")
+    return exact_bounds(bench.cut_after(net, k), box, bigm="deeppoly")
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
