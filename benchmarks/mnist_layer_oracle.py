@@ -1,6 +1,7 @@
 """Where a deep mnist_fc network's bounds are lost, and what tighter hidden-layer bounds would buy.
 
     python3 benchmarks/mnist_layer_oracle.py [--probe 20] [--probe-timeout 5] [--threads 1]
+                                             [--refine 1,2,3 [--refine-timeout 1] [--slack 0.1]]
                                              [--out JSON] 256x6/prop_5_0.05 [...]
 
 For each instance's first input box, per hidden layer: the unstable neurons by DeepPoly, by
@@ -15,7 +16,14 @@ intermediate bounds (a MILP per neuron, as alpha-beta-CROWN's mnist_fc configura
 have to go; it is never a verdict. Last, a sound probe of what such bounds cost here: for the first
 `--probe` neurons of hidden layers 1 and 2 that the attacks never see change sign but the bounds
 call unstable, `reach.check(..., split="relu")` of that sign on the network cut after the
-neuron, `--probe-timeout` seconds each. Prints tables and writes JSON (default
+neuron, `--probe-timeout` seconds each. With `--refine LAYERS`, what such bounds cost when every
+neuron gets them, soundly: hidden layer by hidden layer, each neuron the bounds call unstable gets
+its upper bound tried at its attacked maximum plus `--slack` times its attacked range (0 where the
+attacks never see it positive and that is above) and its lower bound likewise, each by a ReLU
+search on the network cut after it with the earlier layers' refined bounds given
+(`--refine-timeout` seconds per bound; a proved bound replaces the old one); then the later
+layers' bounds are tightened again over the refined ones, and the property's lowest row bound
+(sound: > 0 proves the box) is reported. Prints tables and writes JSON (default
 benchmarks/results/mnist_layer_oracle.json) with the commit. Data from $VNNCOMP2022_DIR/mnist_fc
 (default ../shared/data/vnncomp2022/mnist_fc).
 """
@@ -37,7 +45,9 @@ from bench_vnncomp import start_mnist, write_results  # noqa: E402
 from reach.domains.deeppoly import DeepPoly  # noqa: E402
 from reach.network import Affine, Network  # noqa: E402
 from reach.onnx import load_onnx  # noqa: E402
-from reach.relu_bab import tighten_hidden  # noqa: E402
+from reach.box import Box  # noqa: E402
+from reach.relu_bab import (_bound, _choose_neurons, _optimised, _subresult, _within,  # noqa: E402
+                            hidden_widths, tighten_hidden, unstable_counts)
 from reach.vnnlib import read_vnnlib  # noqa: E402
 
 
@@ -135,16 +145,143 @@ def stability_probe(net: Network, box: reach.Box, k: int, ranges, known, count: 
             "median_s": secs[len(secs) // 2] if secs else None, "neurons": results}
 
 
+def search_within(dom: DeepPoly, spec: Network, box: Box, prop: reach.LinearProperty, given, timeout: float,
+                  optimise: int = 20, batch: int = 64) -> tuple[str, int]:
+    """("holds" or "unknown", subdomains bounded): the ReLU search of reach.relu_bab (DeepPoly
+    with split clamps, the optimised bound, BaBSR-style scores, inherited bounds) on `spec` over
+    `box` (batch of one), every subdomain also within `given` (per layer (1, n) or None: bounds
+    that hold on the whole box), without its falsifier, hidden-layer pass and warm start."""
+    t0 = time.perf_counter()
+    frontier = torch.zeros(1, sum(hidden_widths(spec)), dtype=torch.int8)
+    inherited, bounded = None, 0
+    while frontier.shape[0]:
+        if time.perf_counter() - t0 > timeout:
+            return "unknown", bounded
+        phases, frontier = frontier[-batch:], frontier[:-batch]
+        own = None
+        if inherited is not None:
+            own = (inherited[0][-batch:], inherited[1][-batch:])
+            inherited = (inherited[0][:-batch], inherited[1][:-batch])
+        res, lo, hi, score = _bound(dom, spec, box, phases, _within(given, own, spec))
+        bounded += phases.shape[0]
+        proved = res.extra["infeasible"] | prop.proved_by(res.output.lower)
+        if optimise and not bool(proved.all()):
+            todo = ~proved
+            low = _optimised(dom, spec, box, phases[todo], _subresult(res, todo), prop, optimise,
+                             deadline=t0 + timeout)[0]
+            proved = proved.clone()
+            proved[todo] = prop.proved_by(torch.maximum(low, res.output.lower[todo]))
+        open_ = ~proved
+        if not bool(open_.any()):
+            continue
+        phases, lo, hi, score = phases[open_], lo[open_], hi[open_], score[open_]
+        j = _choose_neurons(lo, hi, score, phases)
+        if bool((j < 0).any()):
+            return "unknown", bounded
+        rows = torch.arange(phases.shape[0])
+        active, inactive = phases.clone(), phases.clone()
+        active[rows, j], inactive[rows, j] = 1, -1
+        frontier = torch.cat([frontier, inactive, active])
+        inherited = (torch.cat([lo, lo]), torch.cat([hi, hi])) if inherited is None else \
+            (torch.cat([inherited[0], lo, lo]), torch.cat([inherited[1], hi, hi]))
+    return "holds", bounded
+
+
+def _bound_property(side: str, threshold: float) -> reach.LinearProperty:
+    """The unsafe side of "z < threshold" (side "upper") or "z > threshold" (side "lower")."""
+    sign = -1.0 if side == "upper" else 1.0
+    return reach.LinearProperty([(torch.tensor([[sign]], dtype=torch.float64),
+                                  torch.tensor([sign * threshold], dtype=torch.float64))])
+
+
+def refine_layers(net: Network, box: reach.Box, prop: reach.LinearProperty, res: dict, layers, timeout: float,
+                  slack: float, iters: int = 20, native: bool = True) -> tuple[list[dict], list]:
+    """`--refine`: per hidden layer in `layers` (in order), every neuron the current bounds call
+    unstable gets each bound tried at its attacked range widened by `slack` of its width (clipped
+    at 0 where the attacks see one sign: then the bound also makes it stable) by `search_within`
+    on the network cut after it, the earlier layers' refined bounds given; proved bounds replace
+    the old. Then the later layers are tightened again over them (tighten_hidden) and the
+    property's lowest row bound is computed, sound. Mutates nothing in `res`. Returns one dict per
+    layer and the refined bounds (DeepPoly's `given`: (1, n_k) pairs per ReLU layer). `native`:
+    DeepPoly's kernel where it builds (verify's default domain), else the torch code."""
+    spec = net.with_spec(prop.C)
+    one = reach.Box(box.lower.unsqueeze(0), box.upper.unsqueeze(0))
+    dom = DeepPoly(sound=True, native=native)
+    given = [None if b is None else (b[0].clone(), b[1].clone()) for b in res["known"]]
+    before = float(dom.run(spec, one, given=given).output.lower[0].min())  # over tighten_hidden's bounds alone
+    relu, out, t_all = res["relu"], [], time.perf_counter()
+    for i in layers:
+        k = relu[i]
+        a_lo, a_hi = res["ranges"][k]
+        lo, hi = given[k][0][0], given[k][1][0]
+        row = {"hidden_layer": i, "candidates": 0, "tried": 0, "upper_proved": 0, "lower_proved": 0,
+               "subdomains": 0, "seconds_proved": 0.0, "seconds_unproved": 0.0}
+        t = time.perf_counter()
+        for j in torch.nonzero((lo < 0) & (hi > 0)).squeeze(1).tolist():
+            row["candidates"] += 1
+            cut = cut_after(net, k, slice(j, j + 1))
+            width = float(a_hi[j] - a_lo[j])
+            for side in ("upper", "lower"):
+                if side == "upper":
+                    thr = float(a_hi[j]) + slack * width
+                    thr = min(thr, 0.0) if a_hi[j] <= 0 else thr
+                    if thr >= float(hi[j]):
+                        continue
+                else:
+                    thr = float(a_lo[j]) - slack * width
+                    thr = max(thr, 0.0) if a_lo[j] >= 0 else thr
+                    if thr <= float(lo[j]):
+                        continue
+                p = _bound_property(side, thr)
+                s = time.perf_counter()
+                verdict, n = search_within(dom, cut.with_spec(p.C), one, p, given[:k] + [None], timeout)
+                row["tried"] += 1
+                row["subdomains"] += n
+                row["seconds_proved" if verdict == "holds" else "seconds_unproved"] += time.perf_counter() - s
+                if verdict == "holds":
+                    row[f"{side}_proved"] += 1
+                    if side == "upper":
+                        given[k][1][0, j] = thr
+                    else:
+                        given[k][0][0, j] = thr
+        row["layer_seconds"] = round(time.perf_counter() - t, 2)
+        later = tighten_hidden(dom, spec, one, dom.run(spec, one, given=given).layer_bounds, iters)
+        for m in relu:
+            if m > k:
+                given[m] = (torch.maximum(given[m][0], later[m][0]), torch.minimum(given[m][1], later[m][1]))
+        row["unstable_after"] = unstable_counts(given, spec)
+        row["lowest_row_bound"] = float(dom.run(spec, one, given=given).output.lower[0].min())
+        row["lowest_row_bound_before"] = before
+        row["total_seconds"] = round(time.perf_counter() - t_all, 2)
+        row["seconds_proved"], row["seconds_unproved"] = round(row["seconds_proved"], 2), round(row["seconds_unproved"], 2)
+        out.append(row)
+    return out, given
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("instances", nargs="+", help="MODEL/PROPERTY, e.g. 256x6/prop_5_0.05")
     ap.add_argument("--probe", type=int, default=20, help="neurons probed per layer (hidden layers 1, 2; 0: none)")
     ap.add_argument("--probe-timeout", type=float, default=5.0, help="seconds per probed neuron (default 5)")
+    ap.add_argument("--refine", default="", help="hidden layers to refine by a search per neuron, e.g. 1,2,3 "
+                    "(default: none)")
+    ap.add_argument("--refine-timeout", type=float, default=1.0, help="seconds per refined bound (default 1)")
+    ap.add_argument("--slack", type=float, default=0.1,
+                    help="a refined bound is tried this share of the attacked range outside it (default 0.1)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", help="JSON (default benchmarks/results/mnist_layer_oracle.json)")
     args = ap.parse_args(argv)
     if args.probe < 0 or args.probe_timeout <= 0 or args.threads < 1:
         print("mnist_layer_oracle: --probe must be >= 0, --probe-timeout > 0 and --threads >= 1", file=sys.stderr)
+        return 2
+    try:
+        refine = [int(x) for x in args.refine.split(",")] if args.refine else []
+    except ValueError:
+        refine = None
+    if refine is None or any(i < 1 for i in refine) or refine != sorted(set(refine)) or args.refine_timeout <= 0 \
+            or args.slack < 0:
+        print(f"mnist_layer_oracle: --refine takes increasing hidden layers >= 1 (got {args.refine!r}), "
+              f"--refine-timeout > 0 and --slack >= 0", file=sys.stderr)
         return 2
     started = start_mnist(args.instances, args.threads)
     if started is None:
@@ -154,6 +291,11 @@ def main(argv=None) -> int:
         model_name, prop_name = inst.split("/")
         net = load_onnx(data / "onnx" / f"mnist-net_{model_name}.onnx.gz")
         box, polys = read_vnnlib(data / "vnnlib" / f"{prop_name}.vnnlib.gz").cases[0]
+        hidden = sum(layer.relu for layer in net.layers)
+        if refine and refine[-1] >= hidden:
+            print(f"mnist_layer_oracle: {inst} has hidden layers 0..{hidden - 1}; --refine {args.refine} asks for "
+                  f"{refine[-1]}", file=sys.stderr)
+            return 2
         t = time.perf_counter()
         res = layers_and_oracle(net, box, reach.LinearProperty(polys))
         print(f"\n{inst} ({time.perf_counter() - t:.1f} s)")
@@ -173,11 +315,24 @@ def main(argv=None) -> int:
                 probes[str(i)] = p
                 print(f"probe, hidden layer {i}: {p['proved']} of {p['probed']} proved stable (of {p['candidates']} "
                       f"candidates), median {p['median_s']} s", flush=True)
+        refined = []
+        if refine:
+            refined = refine_layers(net, box, reach.LinearProperty(polys), res, refine, args.refine_timeout,
+                                    args.slack)[0]
+            print(f"refined by a search per bound ({args.refine_timeout:g} s each, slack {args.slack:g}; lowest row "
+                  f"bound over tighten_hidden's bounds {refined[0]['lowest_row_bound_before']:.3f}):")
+            print(f"{'hidden layer':>12} {'unstable':>8} {'tried':>5} {'upper':>5} {'lower':>5} {'s proved':>8} "
+                  f"{'s not':>7} {'unstable after, per layer':>28} {'lowest row':>10} {'total s':>7}")
+            for r in refined:
+                print(f"{r['hidden_layer']:>12} {r['candidates']:>8} {r['tried']:>5} {r['upper_proved']:>5} "
+                      f"{r['lower_proved']:>5} {r['seconds_proved']:>8.1f} {r['seconds_unproved']:>7.1f} "
+                      f"{str(r['unstable_after']):>28} {r['lowest_row_bound']:>10.3f} {r['total_seconds']:>7.1f}")
         out_rows.append({"model": model_name, "property": prop_name, "layers": res["layers"], "oracle": res["oracle"],
-                         "probes": probes})
+                         "probes": probes, "refined": refined})
     out = Path(args.out or ROOT / "benchmarks" / "results" / "mnist_layer_oracle.json")
     write_results(out, "mnist_layer_oracle.py", argv, load0, args.threads,
                   {"commit": code_version, "probe": args.probe, "probe_timeout": args.probe_timeout,
+                   "refine": refine, "refine_timeout": args.refine_timeout, "slack": args.slack,
                    "torch_threads": args.threads, "rows": out_rows})
     return 0
 

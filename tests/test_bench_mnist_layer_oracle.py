@@ -71,3 +71,45 @@ def test_an_unknown_instance_is_named_and_exits_2(capsys, monkeypatch, tmp_path)
     assert bench.main(["256x6/prop_5_0.05"]) == 2
     err = capsys.readouterr().err
     assert str(tmp_path) in err and "256x6/prop_5_0.05" in err and "VNNCOMP2022_DIR" in err
+
+
+def _refined(seed, slack):
+    net, box, prop = _case(seed)
+    res = bench.layers_and_oracle(net, box, prop, iters=5, **ATTACK)
+    rows, given = bench.refine_layers(net, box, prop, res, [1, 2], timeout=2.0, slack=slack, iters=5)
+    misses = 0  # exact values outside the refined bounds
+    for k in res["relu"][1:]:
+        ex = _exact_pre(net, box, k)
+        lo, hi = given[k][0][0], given[k][1][0]
+        misses += int(((lo > ex.lower + 1e-7) | (hi < ex.upper - 1e-7)).sum())
+    return net, box, prop, res, rows, given, misses
+
+
+def test_refined_bounds_enclose_the_exact_ranges_and_some_are_tighter():
+    tightened = 0
+    for seed in range(3):
+        net, box, prop, res, rows, given, misses = _refined(seed, 0.1)
+        assert [r["hidden_layer"] for r in rows] == [1, 2]
+        assert misses == 0, seed  # sound
+        for k in res["relu"][1:]:
+            lo, hi = given[k][0][0], given[k][1][0]
+            was_lo, was_hi = res["known"][k][0][0], res["known"][k][1][0]
+            assert bool((lo >= was_lo).all() & (hi <= was_hi).all())  # never looser than before
+            tightened += int(((lo > was_lo) | (hi < was_hi)).sum())
+        exact_rows = exact_bounds(net.with_spec(prop.C), box, bigm="deeppoly")
+        assert rows[-1]["lowest_row_bound"] <= float(exact_rows.lower.min()) + 1e-7  # a sound bound of the property
+        assert sum(r["upper_proved"] + r["lower_proved"] for r in rows) <= sum(r["tried"] for r in rows)
+    assert tightened >= 1, tightened  # the refinement does something
+
+
+def test_a_planted_search_that_proves_every_bound_is_caught(monkeypatch):
+    monkeypatch.setattr(bench, "search_within", lambda *a, **k: ("holds", 0))
+    assert sum(_refined(seed, 0.0)[-1] for seed in range(3)) >= 1  # the enclosure check above would fail
+
+
+def test_bad_refine_arguments_exit_2_with_the_value_named(capsys):
+    for bad in (["--refine", "0"], ["--refine", "2,1"], ["--refine", "x"], ["--refine", "1", "--slack", "-1"],
+                ["--refine", "1", "--refine-timeout", "0"]):
+        assert bench.main([*bad, "256x6/prop_5_0.05"]) == 2
+        err = capsys.readouterr().err
+        assert "--refine" in err, bad
