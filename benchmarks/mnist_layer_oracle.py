@@ -148,9 +148,10 @@ def stability_probe(net: Network, box: reach.Box, k: int, ranges, known, count: 
 def search_within(dom: DeepPoly, spec: Network, box: Box, prop: reach.LinearProperty, given, timeout: float,
                   optimise: int = 20, batch: int = 64) -> tuple[str, int]:
     """("holds" or "unknown", subdomains bounded): the ReLU search of reach.relu_bab (DeepPoly
-    with split clamps, the optimised bound, BaBSR-style scores, inherited bounds) on `spec` over
-    `box` (batch of one), every subdomain also within `given` (per layer (1, n) or None: bounds
-    that hold on the whole box), without its falsifier, hidden-layer pass and warm start."""
+    with split clamps, the optimised bound, DeepPoly's branching scores, inherited bounds) on
+    `spec` over `box` (batch of one), every subdomain also within `given` (per layer (1, n) or
+    None: bounds that hold on the whole box), without its falsifier, hidden-layer pass, warm
+    start and combined scores (what is shared here is the earlier layers' bounds)."""
     t0 = time.perf_counter()
     frontier = torch.zeros(1, sum(hidden_widths(spec)), dtype=torch.int8)
     inherited, bounded = None, 0
