@@ -1,7 +1,7 @@
 """Where a deep mnist_fc network's bounds are lost, and what tighter hidden-layer bounds would buy.
 
     python3 benchmarks/mnist_layer_oracle.py [--probe 20] [--probe-timeout 5] [--threads 1]
-                                             [--refine 1,2,3 [--refine-timeout 1] [--slack 0.1]]
+                                             [--refine 1,2,3 [--refine-timeout 1] [--slack 0.1] [--search S]]
                                              [--out JSON] 256x6/prop_5_0.05 [...]
 
 For each instance's first input box, per hidden layer: the unstable neurons by DeepPoly, by
@@ -23,7 +23,9 @@ attacks never see it positive and that is above) and its lower bound likewise, e
 search on the network cut after it with the earlier layers' refined bounds given
 (`--refine-timeout` seconds per bound; a proved bound replaces the old one); then the later
 layers' bounds are tightened again over the refined ones, and the property's lowest row bound
-(sound: > 0 proves the box) is reported. Prints tables and writes JSON (default
+(sound: > 0 proves the box) is reported; with `--search S`, then the ReLU search of `verify`
+(`reach.check(..., "deeppoly-native", split="relu")`) for S seconds with the refined bounds as its
+`hidden_bounds`, and the seconds from the attacks' start to its verdict. Prints tables and writes JSON (default
 benchmarks/results/mnist_layer_oracle.json) with the commit. Data from $VNNCOMP2022_DIR/mnist_fc
 (default ../shared/data/vnncomp2022/mnist_fc).
 """
@@ -49,6 +51,7 @@ from reach.box import Box  # noqa: E402
 from reach.relu_bab import (_bound, _choose_neurons, _optimised, _subresult, _within,  # noqa: E402
                             hidden_widths, tighten_hidden, unstable_counts)
 from reach.vnnlib import read_vnnlib  # noqa: E402
+from verify.decide import Options  # noqa: E402
 
 
 def cut_after(net: Network, k: int, rows=slice(None)) -> Network:
@@ -269,6 +272,8 @@ def main(argv=None) -> int:
     ap.add_argument("--refine-timeout", type=float, default=1.0, help="seconds per refined bound (default 1)")
     ap.add_argument("--slack", type=float, default=0.1,
                     help="a refined bound is tried this share of the attacked range outside it (default 0.1)")
+    ap.add_argument("--search", type=float, default=0.0,
+                    help="after --refine, seconds of the ReLU search with the refined bounds (default 0: none)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", help="JSON (default benchmarks/results/mnist_layer_oracle.json)")
     args = ap.parse_args(argv)
@@ -280,9 +285,10 @@ def main(argv=None) -> int:
     except ValueError:
         refine = None
     if refine is None or any(i < 1 for i in refine) or refine != sorted(set(refine)) or args.refine_timeout <= 0 \
-            or args.slack < 0:
+            or args.slack < 0 or args.search < 0 or (args.search and not refine):
         print(f"mnist_layer_oracle: --refine takes increasing hidden layers >= 1 (got {args.refine!r}), "
-              f"--refine-timeout > 0 and --slack >= 0", file=sys.stderr)
+              f"--refine-timeout > 0, --slack >= 0 and --search >= 0 (with --refine; got {args.search:g})",
+              file=sys.stderr)
         return 2
     started = start_mnist(args.instances, args.threads)
     if started is None:
@@ -297,7 +303,7 @@ def main(argv=None) -> int:
             print(f"mnist_layer_oracle: {inst} has hidden layers 0..{hidden - 1}; --refine {args.refine} asks for "
                   f"{refine[-1]}", file=sys.stderr)
             return 2
-        t = time.perf_counter()
+        t = started_at = time.perf_counter()
         res = layers_and_oracle(net, box, reach.LinearProperty(polys))
         print(f"\n{inst} ({time.perf_counter() - t:.1f} s)")
         print(f"{'hidden layer':>12} {'unstable: deeppoly':>19} {'tightened':>9} {'attacked':>8} "
@@ -316,10 +322,10 @@ def main(argv=None) -> int:
                 probes[str(i)] = p
                 print(f"probe, hidden layer {i}: {p['proved']} of {p['probed']} proved stable (of {p['candidates']} "
                       f"candidates), median {p['median_s']} s", flush=True)
-        refined = []
+        refined, search = [], None
         if refine:
-            refined = refine_layers(net, box, reach.LinearProperty(polys), res, refine, args.refine_timeout,
-                                    args.slack)[0]
+            refined, given = refine_layers(net, box, reach.LinearProperty(polys), res, refine, args.refine_timeout,
+                                           args.slack)
             print(f"refined by a search per bound ({args.refine_timeout:g} s each, slack {args.slack:g}; lowest row "
                   f"bound over tighten_hidden's bounds {refined[0]['lowest_row_bound_before']:.3f}):")
             print(f"{'hidden layer':>12} {'unstable':>8} {'tried':>5} {'upper':>5} {'lower':>5} {'s proved':>8} "
@@ -328,12 +334,24 @@ def main(argv=None) -> int:
                 print(f"{r['hidden_layer']:>12} {r['candidates']:>8} {r['tried']:>5} {r['upper_proved']:>5} "
                       f"{r['lower_proved']:>5} {r['seconds_proved']:>8.1f} {r['seconds_unproved']:>7.1f} "
                       f"{str(r['unstable_after']):>28} {r['lowest_row_bound']:>10.3f} {r['total_seconds']:>7.1f}")
+            if args.search:
+                t = time.perf_counter()
+                r = reach.check(net, box, reach.LinearProperty(polys), "deeppoly-native", split="relu",
+                                timeout=args.search, max_leaves=Options.max_leaves,  # verify's
+                                hidden_bounds=[given[k] for k in res["relu"]])
+                search = {"verdict": r.verdict, "seconds": round(time.perf_counter() - t, 2),
+                          "subdomains": r.stats.get("leaves"), "closed": r.stats.get("closed"),
+                          "stopped": r.stats.get("stopped"),
+                          "seconds_from_start": round(time.perf_counter() - started_at, 2)}
+                print(f"search with the refined bounds: {search['verdict']} in {search['seconds']:.1f} s, "
+                      f"{search['subdomains']} subdomains, {search['closed']:.4f} of the tree closed; "
+                      f"{search['seconds_from_start']:.1f} s from the attacks' start")
         out_rows.append({"model": model_name, "property": prop_name, "layers": res["layers"], "oracle": res["oracle"],
-                         "probes": probes, "refined": refined})
+                         "probes": probes, "refined": refined, "search": search})
     out = Path(args.out or ROOT / "benchmarks" / "results" / "mnist_layer_oracle.json")
     write_results(out, "mnist_layer_oracle.py", argv, load0, args.threads,
                   {"commit": code_version, "probe": args.probe, "probe_timeout": args.probe_timeout,
-                   "refine": refine, "refine_timeout": args.refine_timeout, "slack": args.slack,
+                   "refine": refine, "refine_timeout": args.refine_timeout, "slack": args.slack, "search": args.search,
                    "torch_threads": args.threads, "rows": out_rows})
     return 0
 

@@ -367,7 +367,11 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
     back-substituted again (DeepPoly's `known`); kept beside the open leaves in float32, rounded
     outward, which the default `max_frontier` counts. `dtype=torch.float32` (a domain option)
     bounds in float32 (sound, as every domain's float32 mode); float64 by default (on ACAS Xu
-    4_2 / prop 2 float32 was 12% faster for 4% more leaves)."""
+    4_2 / prop 2 float32 was 12% faster for 4% more leaves). `hidden_bounds` (ReLU splitting
+    only): per hidden ReLU layer None or (lower, upper) pre-activation bounds that hold for every
+    input of the box, e.g. from a sound search per neuron; every subdomain is bounded within them
+    (relu_bab.supplied_bounds). They are trusted, not checked: bounds that miss a value some
+    input reaches make the verdict unsound."""
     t0 = time.perf_counter()
     if not isinstance(network, Network):
         raise TypeError(f"check: network must be a reach.Network, got {type(network).__name__}")
@@ -405,6 +409,9 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
         stats["seconds"] = time.perf_counter() - t0
         whole = Box(input_box.lower.unsqueeze(0), input_box.upper.unsqueeze(0), _check=False)
         return CheckResult(verdict, cex, cex_out, whole, [verdict], stats)
+    if domain_options.pop("hidden_bounds", None) is not None:
+        raise ValueError(f"check: hidden_bounds applies to ReLU splitting only (split='relu', or 'auto' where it "
+                         f"picks ReLU splitting); this search splits inputs (split={split!r})")
     batch_size = relu_batch_size(network.with_spec(prop.C)) if batch_size is None else batch_size
     dom = get_domain(domain, sound=True, dtype=dtype, **domain_options)
     H = sum(hidden_widths(network))

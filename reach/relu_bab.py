@@ -486,11 +486,48 @@ def _within(known, inherited, spec: Network):
             for o, k in zip(own, known)]
 
 
+def supplied_bounds(hidden_bounds, spec: Network) -> list | None:
+    """check(hidden_bounds=...) as DeepPoly's `given` for `spec`: one entry per hidden ReLU layer
+    of the network, in order, each None or (lower, upper) of that layer's width (shape (n,) or
+    (1, n)); returned per layer of `spec` as float64 (1, n) pairs, None elsewhere. ValueError
+    naming the layer for a wrong count, shape, NaN or lower > upper."""
+    if hidden_bounds is None:
+        return None
+    relu = [k for k, layer in enumerate(spec.layers) if layer.relu]
+    if not isinstance(hidden_bounds, (list, tuple)) or len(hidden_bounds) != len(relu):
+        got = len(hidden_bounds) if isinstance(hidden_bounds, (list, tuple)) else type(hidden_bounds).__name__
+        raise ValueError(f"check: hidden_bounds needs one entry (None or (lower, upper)) per hidden ReLU layer: "
+                         f"{len(relu)} for this network, got {got}")
+    out = [None] * len(spec.layers)
+    for i, (k, entry) in enumerate(zip(relu, hidden_bounds)):
+        if entry is None:
+            continue
+        if not isinstance(entry, (list, tuple)) or len(entry) != 2:
+            raise ValueError(f"check: hidden_bounds[{i}] must be None or a pair (lower, upper)")
+        n = spec.layers[k].W.shape[0]
+        pair = []
+        for name, v in zip(("lower", "upper"), entry):
+            v = torch.as_tensor(v, dtype=torch.float64)
+            if v.numel() != n or v.dim() > 2 or (v.dim() == 2 and v.shape[0] != 1):
+                raise ValueError(f"check: hidden_bounds[{i}] {name} has shape {tuple(v.shape)}; hidden layer {i} "
+                                 f"has {n} neurons: expected ({n},) or (1, {n})")
+            if bool(torch.isnan(v).any()):
+                raise ValueError(f"check: hidden_bounds[{i}] {name} holds NaN")
+            pair.append(v.reshape(1, n).clone())
+        bad = torch.nonzero(pair[0][0] > pair[1][0]).squeeze(1)
+        if bad.numel():
+            j = int(bad[0])
+            raise ValueError(f"check: hidden_bounds[{i}] has lower > upper at neuron {j} "
+                             f"({float(pair[0][0, j])!r} > {float(pair[1][0, j])!r})")
+        out[k] = (pair[0], pair[1])
+    return out
+
+
 def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier, *, max_leaves: int,
                max_frontier: int | None, timeout: float | None, batch_size: int | None, t0: float,
                optimise: int = 40, optimise_hidden: int = 20, hidden_after: int = HIDDEN_AFTER, warm_start: bool = True,
                inherit_bounds: bool = True, scores: str = "combined", beta_hidden: int = 0, beta_every: int = 5,
-               **domain_options):
+               hidden_bounds=None, **domain_options):
     """The ReLU-splitting search; `check` has validated the arguments. Returns (verdict,
     counterexample, output, stats). `optimise`: Adam steps of the output bound's slopes and
     multipliers per unproved subdomain; `optimise_hidden`: of the hidden layers' bounds
@@ -506,12 +543,17 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
     Adam steps (tighten_subdomains: slopes and split multipliers per subdomain) and is bounded
     again with them, before the optimised bound, if its number of splits is a multiple of
     `beta_every` (its children inherit the bounds); 0: off, the default (docs/reach.md,
-    "Hidden bounds of each subdomain, with its split multipliers")."""
+    "Hidden bounds of each subdomain, with its split multipliers"). `hidden_bounds`
+    (supplied_bounds): pre-activation bounds of the hidden layers that the caller guarantees for
+    every input of the box, e.g. from a sound search per neuron; every subdomain's bounds are
+    intersected with them from the first round on, and the hidden layers' pass starts from them.
+    The verdict is sound only if they hold: they are not checked."""
     if scores not in SCORES:
         raise ValueError(f"check: unknown branching scores {scores!r}; choose one of {', '.join(SCORES)}")
     if beta_hidden < 0 or beta_every < 1:
         raise ValueError(f"check: beta_hidden must be >= 0 and beta_every >= 1, got {beta_hidden} and {beta_every}")
     spec = network.with_spec(prop.C)
+    supplied = supplied_bounds(hidden_bounds, spec)
     dom = DeepPoly(sound=True, dtype=domain_options.pop("dtype", torch.float64), **domain_options)
     H = sum(hidden_widths(network))
     warm_start = warm_start and optimise > 0
@@ -526,7 +568,8 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
              "proved": 0, "infeasible": 0, "max_open": 1, "closed": 0.0}
     created = 1
     lo_box, hi_box = input_box.lower.unsqueeze(0), input_box.upper.unsqueeze(0)
-    known = None  # bounds every subdomain lies within (tighten_hidden's)
+    known = supplied  # bounds every subdomain lies within (the caller's, then also tighten_hidden's)
+    hidden_done = False  # tighten_hidden has run
     warm = None  # with warm_start, after the root: (alpha (N, H), beta (N, R, H)) beside the frontier
     inherited = None  # with inherit_bounds, after the root: the parents' (lower (N, H), upper (N, H))
     while frontier.shape[0]:
@@ -548,7 +591,7 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
         infeasible = res.extra["infeasible"]
         proved = infeasible | prop.proved_by(res.output.lower)
         again = None  # the unproved subdomains whose hidden bounds are retightened this round
-        if beta_hidden > 0 and known is not None:
+        if beta_hidden > 0 and hidden_done:
             again = ~proved & ((phases != 0).sum(dim=1) % beta_every == 0)
         if again is not None and bool(again.any()):
             res, lo, hi, score, infeasible, n_again = _retightened(dom, spec, input_box, phases, res, lo, hi, score,
@@ -597,14 +640,15 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
         phases, lo, hi, score = phases[todo], lo[todo], hi[todo], score[todo]
         if warm_start:
             ends = (ends[0][todo], ends[1][todo])
-        if optimise_hidden > 0 and known is None and stats["rounds"] >= hidden_after:
+        if optimise_hidden > 0 and not hidden_done and stats["rounds"] >= hidden_after:
             # still open after a few rounds of bounds and attacks (which refute most sat instances
             # in a fraction of this pass's time): tighten the hidden layers' bounds once, over the
             # whole box, so they hold in every subdomain from the next round on
             t = time.perf_counter()
-            root = _bound(dom, spec, input_box, torch.zeros(1, H, dtype=torch.int8))[0]
-            known = tighten_hidden(dom, spec, input_box, root.layer_bounds, optimise_hidden,
-                                   deadline=None if timeout is None else t0 + timeout)
+            root = _bound(dom, spec, input_box, torch.zeros(1, H, dtype=torch.int8), supplied)[0]
+            known = _merge(tighten_hidden(dom, spec, input_box, root.layer_bounds, optimise_hidden,
+                                          deadline=None if timeout is None else t0 + timeout), supplied)
+            hidden_done = True
             stats["tighten_hidden_s"] = round(time.perf_counter() - t, 3)
             stats["unstable_root"] = unstable_counts(root.layer_bounds, spec)
             stats["unstable_tightened"] = unstable_counts(known, spec)

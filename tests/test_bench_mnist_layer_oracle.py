@@ -109,7 +109,7 @@ def test_a_planted_search_that_proves_every_bound_is_caught(monkeypatch):
 
 def test_bad_refine_arguments_exit_2_with_the_value_named(capsys):
     for bad in (["--refine", "0"], ["--refine", "2,1"], ["--refine", "x"], ["--refine", "1", "--slack", "-1"],
-                ["--refine", "1", "--refine-timeout", "0"]):
+                ["--refine", "1", "--refine-timeout", "0"], ["--search", "10"], ["--refine", "1", "--search", "-1"]):
         assert bench.main([*bad, "256x6/prop_5_0.05"]) == 2
         err = capsys.readouterr().err
         assert "--refine" in err, bad

@@ -466,3 +466,76 @@ def test_bad_subdomain_tightening_options_are_refused():
         reach.check(net, box, prop, split="relu", beta_hidden=-1)
     with pytest.raises(ValueError, match="got 10 and 0"):
         reach.check(net, box, prop, split="relu", beta_hidden=10, beta_every=0)
+
+
+def _exact_hidden(net, box):
+    """Per hidden ReLU layer the exact pre-activation range (the MILP reference on the network cut
+    there), widened by 1e-6 relative for the solver's tolerance: bounds that hold."""
+    out = []
+    for k, layer in enumerate(net.layers):
+        if layer.relu:
+            ex = reach.exact_bounds(Network(net.layers[:k] + [Affine(layer.W, layer.b, False)]), box, bigm="deeppoly")
+            pad = 1e-6 * (1 + torch.maximum(ex.lower.abs(), ex.upper.abs()))
+            out.append((ex.lower - pad, ex.upper + pad))
+    return out
+
+
+def _exact_case(widths, radius, seed):
+    net = random_network(widths, seed=seed)
+    c = torch.from_numpy(np.random.default_rng(seed).standard_normal(widths[0]))
+    box = Box(c - radius, c + radius)
+    ex = reach.exact_bounds(net, box, bigm="deeppoly")
+    return net, box, float(ex.lower[0]), float(ex.upper[0]), _exact_hidden(net, box)
+
+
+@pytest.mark.parametrize("widths,radius", CASES)
+def test_supplied_exact_hidden_bounds_keep_the_exact_verdicts(widths, radius):
+    net, box, lo, hi, exact = _exact_case(widths, radius, sum(widths))
+    safe = reach.check(net, box, _at_most(net, box, hi + 0.01 * (hi - lo)), split="relu", max_leaves=20_000,
+                       hidden_bounds=exact)
+    assert safe.verdict == "holds", safe.stats
+    bad = reach.check(net, box, _at_most(net, box, hi - 0.2 * (hi - lo)), split="relu", max_leaves=20_000,
+                      hidden_bounds=exact)
+    assert bad.verdict == "violated" and float(bad.output[0]) > hi - 0.2 * (hi - lo)
+
+
+def test_supplied_exact_hidden_bounds_shorten_the_search():
+    plain = told = 0  # subdomains; tighter bounds need not shorten every search, but these two by 18 -> 12
+    for seed in (1, 2):
+        net, box, lo, hi, exact = _exact_case([6, 20, 20, 20, 1], 0.4, seed)
+        prop = _at_most(net, box, hi + 0.02 * (hi - lo))
+        plain += reach.check(net, box, prop, split="relu", max_leaves=20_000).stats["leaves"]
+        told += reach.check(net, box, prop, split="relu", max_leaves=20_000, hidden_bounds=exact).stats["leaves"]
+    assert told < plain, (told, plain)  # the bounds are used: fails if check ignores them
+
+
+def test_supplied_hidden_bounds_reach_every_subdomain_from_the_first_round(monkeypatch):
+    """Bounds supplied for the first hidden layer that cut its range to a sliver are what every
+    subdomain's DeepPoly call sees (they are trusted: here they are deliberately wrong, and the
+    search must not widen them back)."""
+    net = random_network([4, 10, 10, 1], seed=3)
+    box = Box(torch.full((4,), -0.5, dtype=torch.float64), torch.full((4,), 0.5, dtype=torch.float64))
+    seen = []
+    real = reach.relu_bab._bound
+
+    def spy(dom, spec, input_box, phases, known=None):
+        seen.append(known)
+        return real(dom, spec, input_box, phases, known)
+    monkeypatch.setattr(reach.relu_bab, "_bound", spy)
+    lo, hi = torch.full((10,), -1e-3, dtype=torch.float64), torch.full((10,), 1e-3, dtype=torch.float64)
+    reach.check(net, box, _at_most(net, box, 1e9), split="relu", hidden_bounds=[(lo, hi), None], max_leaves=50)
+    assert seen and all(k is not None and bool((k[0][0] >= -1e-3).all() & (k[0][1] <= 1e-3).all()) for k in seen)
+
+
+def test_bad_hidden_bounds_are_refused():
+    net = random_network([4, 6, 5, 1], seed=0)
+    box = Box(torch.zeros(4, dtype=torch.float64), torch.ones(4, dtype=torch.float64))
+    prop = _at_most(net, box, 1e9)
+    ok = (torch.zeros(6, dtype=torch.float64), torch.ones(6, dtype=torch.float64))
+    cases = [([ok], "one entry"), ([ok, ok], "shape"), ([(ok[1], ok[0]), None], "lower > upper at neuron 0"),
+             ([(torch.full((6,), float("nan")), ok[1]), None], "NaN"), ([ok[0], None], "a pair")]
+    for bounds, words in cases:
+        with pytest.raises(ValueError, match=words):
+            reach.check(net, box, prop, split="relu", hidden_bounds=bounds)
+    with pytest.raises(ValueError, match="ReLU splitting only"):
+        reach.check(net, box, prop, split="smear", hidden_bounds=[ok, None])
