@@ -234,6 +234,10 @@ def main(argv=None) -> int:
     ap.add_argument("--timeout-scale", type=float, default=1.0, help="each instance's limit: listed timeout x F")
     ap.add_argument("--domain", default="deeppoly-native", help="verify's --domain (default deeppoly-native, verify's)")
     ap.add_argument("--split", default="auto", help="verify's --split (default auto)")
+    ap.add_argument("--refine-hidden", type=int, default=Options.refine_hidden, metavar="M",
+                    help=f"verify's --refine-hidden (default {Options.refine_hidden}, verify's)")
+    ap.add_argument("--refine-after", type=float, default=Options.refine_after, metavar="S",
+                    help=f"decide.Options.refine_after (default {Options.refine_after:g}, verify's)")
     ap.add_argument("--attack", type=int, default=1000, help="random inputs per input box against each unsat")
     ap.add_argument("--threads", type=int, default=1, help="torch threads, as verify's --threads (default 1)")
     ap.add_argument("--out", help="JSON (default benchmarks/results/vnncomp_BENCHMARK.json)")
@@ -260,7 +264,12 @@ def main(argv=None) -> int:
     elif args.sample and args.sample < len(instances):
         keep = set(random.Random(args.seed).sample(range(len(instances)), args.sample))
         instances = [inst for k, inst in enumerate(instances) if k in keep]
-    options = Options(domain=args.domain, split=args.split)
+    try:
+        options = Options(domain=args.domain, split=args.split, refine_hidden=args.refine_hidden,
+                          refine_after=args.refine_after)
+    except ValueError as e:
+        print(f"bench_vnncomp: {e}", file=sys.stderr)
+        return 2
     code_version = commit()  # read before the run: what ran, whatever is edited meanwhile
     load0, t_all, rows = os.getloadavg(), time.perf_counter(), []
 

@@ -45,51 +45,15 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import reach  # noqa: E402
 from bench_vnncomp import start_mnist, write_results  # noqa: E402
 from reach.domains.deeppoly import DeepPoly  # noqa: E402
-from reach.network import Affine, Network  # noqa: E402
+from reach.network import Network  # noqa: E402
+from reach.neuron_bounds import attacked_ranges, cut_after  # noqa: E402
+from reach.neuron_bounds import bound_property as _bound_property  # noqa: E402
 from reach.onnx import load_onnx  # noqa: E402
 from reach.box import Box  # noqa: E402
 from reach.relu_bab import (_bound, _choose_neurons, _optimised, _subresult, _within,  # noqa: E402
                             hidden_widths, tighten_hidden, unstable_counts)
 from reach.vnnlib import read_vnnlib  # noqa: E402
 from verify.decide import Options  # noqa: E402
-
-
-def cut_after(net: Network, k: int, rows=slice(None)) -> Network:
-    """The network whose outputs are layer k's pre-activations (those of `rows`)."""
-    layer = net.layers[k]
-    return Network(net.layers[:k] + [Affine(layer.W[rows], layer.b[rows], False)])
-
-
-def attacked_ranges(net: Network, box: reach.Box, k: int, points: int = 20_000, starts: int = 4, steps: int = 60,
-                    seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
-    """(lower, upper), each (n_k,): the least and greatest pre-activation of each of layer k's
-    neurons found at `points` sampled inputs (half uniform, half vertices) and by `steps` projected
-    signed-gradient steps per neuron and direction from the box centre and `starts` - 1 random
-    starts. Values that inputs of the box reach: inside every sound bound."""
-    lo_b, hi_b = box.lower.double(), box.upper.double()
-    g = torch.Generator().manual_seed(seed)
-    half = points // 2
-    x = torch.cat([lo_b + torch.rand(half, lo_b.numel(), generator=g, dtype=torch.float64) * (hi_b - lo_b),
-                   torch.where(torch.rand(points - half, lo_b.numel(), generator=g) < 0.5, lo_b, hi_b)])
-    pre = cut_after(net, k).to_torch(torch.float64).requires_grad_(False)
-    z = pre(x)
-    low, high = z.min(0).values, z.max(0).values
-    n = z.shape[1]
-    for sign in (1.0, -1.0):
-        for s in range(starts):
-            x0 = ((lo_b + hi_b) / 2).expand(n, -1).clone() if s == 0 else \
-                lo_b + torch.rand(n, lo_b.numel(), generator=g, dtype=torch.float64) * (hi_b - lo_b)
-            step = (hi_b - lo_b) / 4
-            for _ in range(steps):
-                x0.requires_grad_(True)
-                zz = pre(x0).diagonal()  # neuron j at its own point j
-                (grad,) = torch.autograd.grad((sign * zz).sum(), x0)
-                with torch.no_grad():
-                    x0 = torch.minimum(torch.maximum(x0 + step * grad.sign(), lo_b), hi_b)
-                    step = step * 0.93
-                    zz = pre(x0).diagonal()
-                    low, high = torch.minimum(low, zz), torch.maximum(high, zz)
-    return low, high
 
 
 def _unstable(lo, hi) -> int:
@@ -189,13 +153,6 @@ def search_within(dom: DeepPoly, spec: Network, box: Box, prop: reach.LinearProp
         inherited = (torch.cat([lo, lo]), torch.cat([hi, hi])) if inherited is None else \
             (torch.cat([inherited[0], lo, lo]), torch.cat([inherited[1], hi, hi]))
     return "holds", bounded
-
-
-def _bound_property(side: str, threshold: float) -> reach.LinearProperty:
-    """The unsafe side of "z < threshold" (side "upper") or "z > threshold" (side "lower")."""
-    sign = -1.0 if side == "upper" else 1.0
-    return reach.LinearProperty([(torch.tensor([[sign]], dtype=torch.float64),
-                                  torch.tensor([sign * threshold], dtype=torch.float64))])
 
 
 def refine_layers(net: Network, box: reach.Box, prop: reach.LinearProperty, res: dict, layers, timeout: float,

@@ -371,7 +371,10 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
     only): per hidden ReLU layer None or (lower, upper) pre-activation bounds that hold for every
     input of the box, e.g. from a sound search per neuron; every subdomain is bounded within them
     (relu_bab.supplied_bounds). They are trusted, not checked: bounds that miss a value some
-    input reaches make the verdict unsound."""
+    input reaches make the verdict unsound. `refine_hidden=m` (ReLU splitting only; 0, off, by
+    default; with `refine_per_bound`, `refine_slack`, `refine_after`: relu_bab.check_relu): once
+    the search is still open after its hidden-layer pass, hidden ReLU layers 1..m get bounds by a
+    search per neuron (reach.neuron_bounds), proved, not trusted."""
     t0 = time.perf_counter()
     if not isinstance(network, Network):
         raise TypeError(f"check: network must be a reach.Network, got {type(network).__name__}")
@@ -409,9 +412,11 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
         stats["seconds"] = time.perf_counter() - t0
         whole = Box(input_box.lower.unsqueeze(0), input_box.upper.unsqueeze(0), _check=False)
         return CheckResult(verdict, cex, cex_out, whole, [verdict], stats)
-    if domain_options.pop("hidden_bounds", None) is not None:
-        raise ValueError(f"check: hidden_bounds applies to ReLU splitting only (split='relu', or 'auto' where it "
-                         f"picks ReLU splitting); this search splits inputs (split={split!r})")
+    relu_only = [name for name in ("hidden_bounds", "refine_hidden", "refine_per_bound", "refine_slack", "refine_after")
+                 if domain_options.pop(name, None) is not None]
+    if relu_only:
+        raise ValueError(f"check: {', '.join(relu_only)} applies to ReLU splitting only (split='relu', or 'auto' where "
+                         f"it picks ReLU splitting); this search splits inputs (split={split!r})")
     batch_size = relu_batch_size(network.with_spec(prop.C)) if batch_size is None else batch_size
     dom = get_domain(domain, sound=True, dtype=dtype, **domain_options)
     H = sum(hidden_widths(network))

@@ -523,11 +523,39 @@ def supplied_bounds(hidden_bounds, spec: Network) -> list | None:
     return out
 
 
+REFINE_SHARE = 0.6  # check_relu(refine_hidden=): the per-neuron bounds' share of the time left when they start
+REFINE_MAX_LEAVES = 1_000_000  # subdomains per per-neuron bound search (it also stops at refine_per_bound seconds)
+
+
+def _refined(network, spec, input_box, known, layers, dom, domain_options, stats, per_bound, slack, iters, end):
+    """check_relu(refine_hidden=): `known` with hidden layers `layers` refined per neuron
+    (reach.neuron_bounds), each bound proved by this search without a falsifier (the attacked
+    ranges are what inputs reach: a threshold beyond them has no counterexample to look for),
+    hidden pass, warm start or combined scores; within REFINE_SHARE of the time to `end`."""
+    from .neuron_bounds import refine_hidden_bounds  # it imports this module
+
+    def prove(cut, prop, hidden, seconds):
+        return check_relu(cut, input_box, prop, None, max_leaves=REFINE_MAX_LEAVES, max_frontier=None,
+                          timeout=seconds, batch_size=64, t0=time.perf_counter(), optimise=20, optimise_hidden=0,
+                          warm_start=False, scores="deeppoly", hidden_bounds=hidden, dtype=dom.dtype,
+                          **domain_options)[0] == "holds"
+
+    t = time.perf_counter()
+    deadline = None if end is None else t + REFINE_SHARE * max(0.0, end - t)
+    refined, rows = refine_hidden_bounds(network, spec, input_box, known, layers, prove, per_bound=per_bound,
+                                         slack=slack, deadline=deadline, dom=dom, iters=iters)
+    stats["refine_s"] = round(time.perf_counter() - t, 3)
+    stats["refined"] = rows
+    stats["unstable_refined"] = unstable_counts(refined, spec)
+    return refined
+
+
 def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier, *, max_leaves: int,
                max_frontier: int | None, timeout: float | None, batch_size: int | None, t0: float,
                optimise: int = 40, optimise_hidden: int = 20, hidden_after: int = HIDDEN_AFTER, warm_start: bool = True,
                inherit_bounds: bool = True, scores: str = "combined", beta_hidden: int = 0, beta_every: int = 5,
-               hidden_bounds=None, **domain_options):
+               hidden_bounds=None, refine_hidden: int = 0, refine_per_bound: float = 1.0, refine_slack: float = 0.1,
+               refine_after: float = 0.0, **domain_options):
     """The ReLU-splitting search; `check` has validated the arguments. Returns (verdict,
     counterexample, output, stats). `optimise`: Adam steps of the output bound's slopes and
     multipliers per unproved subdomain; `optimise_hidden`: of the hidden layers' bounds
@@ -547,14 +575,26 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
     (supplied_bounds): pre-activation bounds of the hidden layers that the caller guarantees for
     every input of the box, e.g. from a sound search per neuron; every subdomain's bounds are
     intersected with them from the first round on, and the hidden layers' pass starts from them.
-    The verdict is sound only if they hold: they are not checked."""
+    The verdict is sound only if they hold: they are not checked. `refine_hidden` = m > 0: once
+    the hidden layers' pass has run and the search is still open `refine_after` seconds after
+    `t0`, hidden ReLU layers 1..m (the second on) get bounds by a search per neuron
+    (reach.neuron_bounds: each bound tried at the neuron's attacked range widened by
+    `refine_slack` of its width, by this search on the network cut after the neuron for
+    `refine_per_bound` seconds), within REFINE_SHARE of the time left; every subdomain is bounded
+    within them from then on. Sound: a bound is used only once this search proves it.
+    `falsifier` None: no counterexample search (what the per-neuron searches run)."""
     if scores not in SCORES:
         raise ValueError(f"check: unknown branching scores {scores!r}; choose one of {', '.join(SCORES)}")
     if beta_hidden < 0 or beta_every < 1:
         raise ValueError(f"check: beta_hidden must be >= 0 and beta_every >= 1, got {beta_hidden} and {beta_every}")
+    if refine_hidden < 0 or refine_per_bound <= 0 or refine_slack < 0 or refine_after < 0:
+        raise ValueError(f"check: refine_hidden, refine_slack and refine_after must be >= 0 and refine_per_bound > 0, "
+                         f"got {refine_hidden}, {refine_slack}, {refine_after} and {refine_per_bound}")
     spec = network.with_spec(prop.C)
     supplied = supplied_bounds(hidden_bounds, spec)
     dom = DeepPoly(sound=True, dtype=domain_options.pop("dtype", torch.float64), **domain_options)
+    relu_layers = [k for k, layer in enumerate(spec.layers) if layer.relu]
+    refine_todo = list(range(1, min(refine_hidden, len(relu_layers) - 1) + 1))  # hidden layers 1..m that exist
     H = sum(hidden_widths(network))
     warm_start = warm_start and optimise > 0
     R = prop.C.shape[0]
@@ -610,7 +650,7 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
             if warm_start:
                 ends = (torch.zeros(phases.shape[0], H), torch.zeros(phases.shape[0], R, H))
                 ends[0][todo], ends[1][todo] = final
-            found = falsifier.confirm(candidates.reshape(-1, candidates.shape[-1]))  # the bound's own minimisers
+            found = None if falsifier is None else falsifier.confirm(candidates.reshape(-1, candidates.shape[-1]))
             if found is not None:
                 stats["leaves"] = created
                 stats["found_by"] = "bound minimiser"
@@ -626,11 +666,12 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
         # the share of the search tree closed: a subdomain with t splits is 2^-t of it
         stats["closed"] += float((2.0 ** -(phases[proved] != 0).sum(dim=1).double()).sum())
         stats["infeasible"] += int(infeasible.sum())
-        found = falsifier.search(lo_box, hi_box)
+        found = None if falsifier is None else falsifier.search(lo_box, hi_box)
         # once, when the search has cost about what it costs (a subdomain is bounded 1 + optimise times)
-        if found is None and not bool(proved.all()) and falsifier.targeted_due(stats["domain_boxes"] * (1 + optimise)):
+        if found is None and falsifier is not None and not bool(proved.all()) and \
+                falsifier.targeted_due(stats["domain_boxes"] * (1 + optimise)):
             found = falsifier.targeted()
-        stats["attack_points"] = falsifier.points
+        stats["attack_points"] = 0 if falsifier is None else falsifier.points
         if found is not None:
             stats["leaves"] = created
             return "violated", found[0], found[1], stats
@@ -652,6 +693,11 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
             stats["tighten_hidden_s"] = round(time.perf_counter() - t, 3)
             stats["unstable_root"] = unstable_counts(root.layer_bounds, spec)
             stats["unstable_tightened"] = unstable_counts(known, spec)
+        if refine_todo and hidden_done and time.perf_counter() - t0 >= refine_after:
+            known = _refined(network, spec, input_box, known, refine_todo, dom, domain_options, stats,
+                             refine_per_bound, refine_slack, optimise_hidden,
+                             None if timeout is None else t0 + timeout)
+            refine_todo = []
         j = _choose_neurons(lo, hi, score, phases)
         if bool((j < 0).any()):
             stats["stopped"] = "nothing to split"  # a subdomain with every unstable neuron fixed

@@ -101,6 +101,16 @@ def _positive_int(s: str) -> int:
     return v
 
 
+def _count(s: str) -> int:
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {s!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {s!r}")
+    return v
+
+
 def _number_in(lo: float, hi: float, what: str):
     """An argparse type: a finite float in [lo, hi] (NaN and infinities refused)."""
     def parse(s: str) -> float:
@@ -495,7 +505,8 @@ def _decide_options(args):
     from .decide import Options
 
     try:
-        return Options(domain=args.domain, split=args.split, max_leaves=args.max_leaves, attack_share=args.attack_share)
+        return Options(domain=args.domain, split=args.split, max_leaves=args.max_leaves, attack_share=args.attack_share,
+                       refine_hidden=args.refine_hidden)
     except ValueError as e:
         raise InputError(str(e)) from None
 
@@ -631,6 +642,9 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--attack-share", type=_share, default=0.2,
                        help="share of the time for a second, falsification-minded run (interval, longest edge; "
                             "default 0.2) after input splitting; 0 disables. A ReLU-split box gets one run")
+        q.add_argument("--refine-hidden", type=_count, default=0, metavar="M",
+                       help="ReLU splitting: once the search is still open after its hidden-layer pass, hidden "
+                            "layers 1..M get bounds by a sound search per neuron (default 0: off; docs/verify.md)")
         q.add_argument("--threads", type=_positive_int, default=1,
                        help="torch threads for the search (default 1: faster on these small networks, see "
                             "docs/verify.md, Threads)")

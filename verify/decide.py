@@ -61,6 +61,8 @@ class Options:
     split: str = "auto"  # reach.bab.CHECK_SPLITS: an input heuristic, "relu" or "auto"
     max_leaves: int = 1_000_000  # leaves (input splitting) or subdomains (relu) per input box
     attack_share: float = 0.2  # share of each box's time for the falsification-minded second run (input splitting)
+    refine_hidden: int = 0  # ReLU splitting: hidden layers 1..m get bounds by a search per neuron (reach.neuron_bounds)
+    refine_after: float = 0.0  # ... once the search is still open this many seconds after it started
 
     def __post_init__(self):
         if self.domain not in reach.DOMAINS:
@@ -73,6 +75,9 @@ class Options:
         if not 0.0 <= self.attack_share <= 1.0 or self.max_leaves < 1:
             raise ValueError(f"attack_share must be in [0, 1] and max_leaves >= 1, got {self.attack_share} and "
                              f"{self.max_leaves}")
+        if self.refine_hidden < 0 or self.refine_after < 0:
+            raise ValueError(f"refine_hidden and refine_after must be >= 0, got {self.refine_hidden} and "
+                             f"{self.refine_after}")
 
 
 @dataclass
@@ -271,11 +276,18 @@ def decide(model: Model, spec: VnnlibSpec, timeout: float | None = None, options
             budget = None if left is None else left / (len(spec.cases) - k) * (share if run_i == 0 else 1.0)
             if budget is None and run_i == 1:
                 break  # without a timeout the first run goes to max_leaves; no second run
+            relu = {}
+            if options.refine_hidden and effective_split(net, box, dom, spl) == "relu":
+                relu = {"refine_hidden": options.refine_hidden, "refine_after": options.refine_after}
             r = reach.check(net, box, target, dom, timeout=budget, max_leaves=options.max_leaves, split=spl,
-                            attack_samples=attack)
+                            attack_samples=attack, **relu)
             st = r.stats if isinstance(getattr(r, "stats", None), dict) else {}
             info["leaves"] += int(st.get("leaves", 0))
             info["domain_boxes"] += int(st.get("domain_boxes", 0))
+            if "refine_s" in st:  # the per-neuron bounds (Options.refine_hidden): their seconds, proved / tried
+                info["refine_s"] = round(info.get("refine_s", 0.0) + st["refine_s"], 3)
+                info["refine_proved"] = info.get("refine_proved", 0) + sum(r["proved"] for r in st["refined"])
+                info["refine_tried"] = info.get("refine_tried", 0) + sum(r["tried"] for r in st["refined"])
             if r.verdict == "holds":
                 info["holds"] += 1
                 info["decided_by"].append(f"{dom}/{st.get('split', spl)}")

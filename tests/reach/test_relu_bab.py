@@ -28,11 +28,11 @@ CASES = [([3, 8, 8, 1], 0.5), ([5, 12, 12, 1], 0.3), ([6, 16, 8, 8, 1], 0.25), (
 # the search's options: as shipped, and each of its bound improvements switched off
 OPTIONS = [{}, {"hidden_after": 1}, {"warm_start": False}, {"optimise_hidden": 0}, {"inherit_bounds": False},
            {"optimise": 0, "optimise_hidden": 0, "inherit_bounds": False}, {"scores": "deeppoly"},
-           {"beta_hidden": 10, "beta_every": 1, "hidden_after": 1}]
+           {"beta_hidden": 10, "beta_every": 1, "hidden_after": 1}, {"refine_hidden": 2, "hidden_after": 1}]
 
 
 @pytest.mark.parametrize("options", OPTIONS, ids=["default", "hidden-first", "cold", "no-hidden", "no-inherit", "plain",
-                                                  "deeppoly-scores", "beta-hidden"])
+                                                  "deeppoly-scores", "beta-hidden", "refined"])
 @pytest.mark.parametrize("widths,radius", CASES)
 def test_relu_bab_agrees_with_the_exact_reference(widths, radius, options):
     net = random_network(widths, seed=sum(widths))

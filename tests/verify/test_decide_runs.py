@@ -67,3 +67,20 @@ def test_effective_split_is_what_check_runs():
     assert reach.bab.effective_split(net, wide, split="longest") == "longest"
     target = reach.LinearProperty([(torch.ones(1, 1, dtype=torch.float64), torch.tensor([-1e9], dtype=torch.float64))])
     assert reach.check(net, wide, target, split="auto").stats["split"] == "relu"
+
+
+def test_refine_hidden_reaches_the_relu_search_only(monkeypatch):
+    """Options.refine_hidden is passed to a ReLU-split box's check and to no input-split one
+    (where reach.check refuses it)."""
+    seen = []
+
+    def check(net, box, target, domain, *, timeout=None, split=None, **kwargs):
+        seen.append((split, kwargs.get("refine_hidden"), kwargs.get("refine_after")))
+        return reach.CheckResult("unknown", None, None, None, [], {})
+    monkeypatch.setattr(reach, "check", check)
+    options = Options(refine_hidden=1, refine_after=5.0)
+    decide(*_instance(AUTO_INPUT_DIMS + 2), timeout=10.0, options=options)
+    decide(*_instance(AUTO_INPUT_DIMS), timeout=10.0, options=options)
+    assert seen == [("auto", 1, 5.0), ("auto", None, None), ("longest", None, None)]
+    with pytest.raises(ValueError, match="refine_hidden"):
+        Options(refine_hidden=-1)
