@@ -612,20 +612,28 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
     hidden_done = False  # tighten_hidden has run
     warm = None  # with warm_start, after the root: (alpha (N, H), beta (N, R, H)) beside the frontier
     inherited = None  # with inherit_bounds, after the root: the parents' (lower (N, H), upper (N, H))
+    bound_s = None  # seconds per subdomain of the last DeepPoly call
     while frontier.shape[0]:
         if timeout is not None and time.perf_counter() - t0 > timeout:
             stats["stopped"] = "timeout"
             break
         stats["rounds"] += 1
-        phases, frontier = frontier[-B_max:], frontier[:-B_max]  # depth first: the newest
+        B = B_max
+        if timeout is not None and bound_s is not None:
+            # the DeepPoly call is the one step no clock stops (the kernel's, or one long torch op):
+            # near the end, fewer subdomains, so that it ends within about half the time left
+            B = max(1, min(B_max, int(0.5 * (t0 + timeout - time.perf_counter()) / bound_s)))
+        phases, frontier = frontier[-B:], frontier[:-B]  # depth first: the newest
         init = None
         if warm is not None:
-            init, warm = (warm[0][-B_max:], warm[1][-B_max:]), (warm[0][:-B_max], warm[1][:-B_max])
+            init, warm = (warm[0][-B:], warm[1][-B:]), (warm[0][:-B], warm[1][:-B])
         own = None
         if inherited is not None:
-            own = (inherited[0][-B_max:], inherited[1][-B_max:])
-            inherited = (inherited[0][:-B_max], inherited[1][:-B_max])
+            own = (inherited[0][-B:], inherited[1][-B:])
+            inherited = (inherited[0][:-B], inherited[1][:-B])
+        t_bound = time.perf_counter()
         res, lo, hi, score = _bound(dom, spec, input_box, phases, _within(known, own, spec))
+        bound_s = (time.perf_counter() - t_bound) / phases.shape[0]
         stats["domain_calls"] += 1
         stats["domain_boxes"] += phases.shape[0]
         infeasible = res.extra["infeasible"]

@@ -539,3 +539,27 @@ def test_bad_hidden_bounds_are_refused():
             reach.check(net, box, prop, split="relu", hidden_bounds=bounds)
     with pytest.raises(ValueError, match="ReLU splitting only"):
         reach.check(net, box, prop, split="smear", hidden_bounds=[ok, None])
+
+
+def test_the_last_rounds_shrink_so_the_search_ends_near_its_timeout(monkeypatch):
+    """The DeepPoly call is the one step the clock cannot stop (the kernel's): with each
+    subdomain's bound made to cost 0.3 s, a full batch of 2 costs 0.6 s, so a search that began a
+    full batch just before its 3 s would end past 3.6 s; it ends within half a batch of 3 s, its
+    last batches smaller."""
+    import time as _time
+
+    from reach import relu_bab
+
+    net, box, prop = _needs_relu_splits(fraction=1e-4)  # 29 subdomains to prove it
+    sizes, real = [], relu_bab._bound
+
+    def slow(dom, spec, input_box, phases, known=None):
+        sizes.append(phases.shape[0])
+        _time.sleep(0.3 * phases.shape[0])
+        return real(dom, spec, input_box, phases, known)
+    monkeypatch.setattr(relu_bab, "_bound", slow)
+    t = _time.perf_counter()
+    r = reach.check(net, box, prop, split="relu", timeout=3.0, batch_size=2, optimise_hidden=0)
+    assert r.verdict == "unknown" and r.stats["stopped"] == "timeout", r.stats
+    assert _time.perf_counter() - t < 3.3 + 0.2, sizes  # 0.2: what the rest of a round costs
+    assert max(sizes) == 2 and sizes[-1] == 1, sizes
