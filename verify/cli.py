@@ -642,9 +642,10 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--attack-share", type=_share, default=0.2,
                        help="share of the time for a second, falsification-minded run (interval, longest edge; "
                             "default 0.2) after input splitting; 0 disables. A ReLU-split box gets one run")
-        q.add_argument("--refine-hidden", type=_count, default=0, metavar="M",
+        q.add_argument("--refine-hidden", type=_count, default=1, metavar="M",
                        help="ReLU splitting: once the search is still open after its hidden-layer pass, hidden "
-                            "layers 1..M get bounds by a sound search per neuron (default 0: off; docs/verify.md)")
+                            "layers 1..M (the second ReLU layer on) get bounds by a sound search per neuron "
+                            "(default 1; 0: off; docs/verify.md)")
         q.add_argument("--threads", type=_positive_int, default=1,
                        help="torch threads for the search (default 1: faster on these small networks, see "
                             "docs/verify.md, Threads)")

@@ -61,7 +61,9 @@ class Options:
     split: str = "auto"  # reach.bab.CHECK_SPLITS: an input heuristic, "relu" or "auto"
     max_leaves: int = 1_000_000  # leaves (input splitting) or subdomains (relu) per input box
     attack_share: float = 0.2  # share of each box's time for the falsification-minded second run (input splitting)
-    refine_hidden: int = 0  # ReLU splitting: hidden layers 1..m get bounds by a search per neuron (reach.neuron_bounds)
+    # ReLU splitting: hidden layer 1 (the second ReLU layer) gets bounds by a search per neuron
+    # (reach.neuron_bounds); mnist_fc 67 -> 71 of 90 (docs/verify.md, "Hidden layer 1 refined per neuron")
+    refine_hidden: int = 1
     refine_after: float = 0.0  # ... once the search is still open this many seconds after it started
 
     def __post_init__(self):
