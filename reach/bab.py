@@ -372,7 +372,8 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
     input of the box, e.g. from a sound search per neuron; every subdomain is bounded within them
     (relu_bab.supplied_bounds). They are trusted, not checked: bounds that miss a value some
     input reaches make the verdict unsound. `refine_hidden=m` (ReLU splitting only; 0, off, by
-    default; with `refine_per_bound`, `refine_slack`, `refine_after`: relu_bab.check_relu): once
+    default; with `refine_per_bound`, `refine_slack`, `refine_after`, `refine_leaves`:
+    relu_bab.check_relu): once
     the search is still open after its hidden-layer pass, hidden ReLU layers 1..m get bounds by a
     search per neuron (reach.neuron_bounds), proved, not trusted."""
     t0 = time.perf_counter()
@@ -412,7 +413,8 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
         stats["seconds"] = time.perf_counter() - t0
         whole = Box(input_box.lower.unsqueeze(0), input_box.upper.unsqueeze(0), _check=False)
         return CheckResult(verdict, cex, cex_out, whole, [verdict], stats)
-    relu_only = [name for name in ("hidden_bounds", "refine_hidden", "refine_per_bound", "refine_slack", "refine_after")
+    relu_only = [name for name in ("hidden_bounds", "refine_hidden", "refine_per_bound", "refine_slack", "refine_after",
+                                   "refine_leaves")
                  if domain_options.pop(name, None) is not None]
     if relu_only:
         raise ValueError(f"check: {', '.join(relu_only)} applies to ReLU splitting only (split='relu', or 'auto' where "

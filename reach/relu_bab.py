@@ -524,18 +524,20 @@ def supplied_bounds(hidden_bounds, spec: Network) -> list | None:
 
 
 REFINE_SHARE = 0.6  # check_relu(refine_hidden=): the per-neuron bounds' share of the time left when they start
-REFINE_MAX_LEAVES = 1_000_000  # subdomains per per-neuron bound search (it also stops at refine_per_bound seconds)
+REFINE_MAX_LEAVES = 1_000_000  # subdomains per per-neuron bound search unless refine_leaves says (time decides)
 
 
-def _refined(network, spec, input_box, known, layers, dom, domain_options, stats, per_bound, slack, iters, end):
+def _refined(network, spec, input_box, known, layers, dom, domain_options, stats, per_bound, slack, iters, end,
+             leaves=None):
     """check_relu(refine_hidden=): `known` with hidden layers `layers` refined per neuron
     (reach.neuron_bounds), each bound proved by this search without a falsifier (the attacked
     ranges are what inputs reach: a threshold beyond them has no counterexample to look for),
-    hidden pass, warm start or combined scores; within REFINE_SHARE of the time to `end`."""
+    hidden pass, warm start or combined scores; within REFINE_SHARE of the time to `end`; each
+    search stops at `per_bound` seconds or `leaves` subdomains (None: REFINE_MAX_LEAVES)."""
     from .neuron_bounds import refine_hidden_bounds  # it imports this module
 
     def prove(cut, prop, hidden, seconds):
-        return check_relu(cut, input_box, prop, None, max_leaves=REFINE_MAX_LEAVES, max_frontier=None,
+        return check_relu(cut, input_box, prop, None, max_leaves=leaves or REFINE_MAX_LEAVES, max_frontier=None,
                           timeout=seconds, batch_size=64, t0=time.perf_counter(), optimise=20, optimise_hidden=0,
                           warm_start=False, scores="deeppoly", hidden_bounds=hidden, dtype=dom.dtype,
                           **domain_options)[0] == "holds"
@@ -555,7 +557,7 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
                optimise: int = 40, optimise_hidden: int = 20, hidden_after: int = HIDDEN_AFTER, warm_start: bool = True,
                inherit_bounds: bool = True, scores: str = "combined", beta_hidden: int = 0, beta_every: int = 5,
                hidden_bounds=None, refine_hidden: int = 0, refine_per_bound: float = 1.0, refine_slack: float = 0.1,
-               refine_after: float = 0.0, **domain_options):
+               refine_after: float = 0.0, refine_leaves: int | None = None, **domain_options):
     """The ReLU-splitting search; `check` has validated the arguments. Returns (verdict,
     counterexample, output, stats). `optimise`: Adam steps of the output bound's slopes and
     multipliers per unproved subdomain; `optimise_hidden`: of the hidden layers' bounds
@@ -580,16 +582,19 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
     `t0`, hidden ReLU layers 1..m (the second on) get bounds by a search per neuron
     (reach.neuron_bounds: each bound tried at the neuron's attacked range widened by
     `refine_slack` of its width, by this search on the network cut after the neuron for
-    `refine_per_bound` seconds), within REFINE_SHARE of the time left; every subdomain is bounded
+    `refine_per_bound` seconds, or `refine_leaves` subdomains if given: a budget the load of the
+    machine does not move), within REFINE_SHARE of the time left; every subdomain is bounded
     within them from then on. Sound: a bound is used only once this search proves it.
     `falsifier` None: no counterexample search (what the per-neuron searches run)."""
     if scores not in SCORES:
         raise ValueError(f"check: unknown branching scores {scores!r}; choose one of {', '.join(SCORES)}")
     if beta_hidden < 0 or beta_every < 1:
         raise ValueError(f"check: beta_hidden must be >= 0 and beta_every >= 1, got {beta_hidden} and {beta_every}")
-    if refine_hidden < 0 or refine_per_bound <= 0 or refine_slack < 0 or refine_after < 0:
-        raise ValueError(f"check: refine_hidden, refine_slack and refine_after must be >= 0 and refine_per_bound > 0, "
-                         f"got {refine_hidden}, {refine_slack}, {refine_after} and {refine_per_bound}")
+    if refine_hidden < 0 or refine_per_bound <= 0 or refine_slack < 0 or refine_after < 0 or \
+            (refine_leaves is not None and refine_leaves < 1):
+        raise ValueError(f"check: refine_hidden, refine_slack and refine_after must be >= 0, refine_per_bound > 0 and "
+                         f"refine_leaves None or >= 1, got {refine_hidden}, {refine_slack}, {refine_after}, "
+                         f"{refine_per_bound} and {refine_leaves}")
     spec = network.with_spec(prop.C)
     supplied = supplied_bounds(hidden_bounds, spec)
     dom = DeepPoly(sound=True, dtype=domain_options.pop("dtype", torch.float64), **domain_options)
@@ -704,7 +709,7 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
         if refine_todo and hidden_done and time.perf_counter() - t0 >= refine_after:
             known = _refined(network, spec, input_box, known, refine_todo, dom, domain_options, stats,
                              refine_per_bound, refine_slack, optimise_hidden,
-                             None if timeout is None else t0 + timeout)
+                             None if timeout is None else t0 + timeout, refine_leaves)
             refine_todo = []
         j = _choose_neurons(lo, hi, score, phases)
         if bool((j < 0).any()):

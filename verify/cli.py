@@ -503,7 +503,7 @@ def _decide_options(args):
 
     try:
         return Options(domain=args.domain, split=args.split, max_leaves=args.max_leaves, attack_share=args.attack_share,
-                       refine_hidden=args.refine_hidden)
+                       refine_hidden=args.refine_hidden, refine_leaves=args.refine_leaves)
     except ValueError as e:
         raise InputError(str(e)) from None
 
@@ -643,6 +643,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="ReLU splitting: once the search is still open after its hidden-layer pass, hidden "
                             "layers 1..M (the second ReLU layer on) get bounds by a sound search per neuron "
                             "(default 1; 0: off; docs/verify.md)")
+        q.add_argument("--refine-leaves", type=_positive_int, default=None, metavar="N",
+                       help="with --refine-hidden: each bound's search stops at N subdomains instead of 1 s "
+                            "(reproducible whatever the load; default: 1 s)")
         q.add_argument("--threads", type=_positive_int, default=1,
                        help="torch threads for the search (default 1: faster on these small networks, see "
                             "docs/verify.md, Threads)")

@@ -53,6 +53,9 @@ class InstanceError(Exception):
 BAD_INPUT = (InstanceError, NetworkFormatError, VnnlibError, OSError)
 
 
+REFINE_LEAVES_CAP_S = 10.0  # with Options.refine_leaves: each bound's search's time cap, a guard only
+
+
 @dataclass(frozen=True)
 class Options:
     """How `decide` searches (docs/verify.md, "ONNX and VNN-LIB")."""
@@ -65,6 +68,7 @@ class Options:
     # (reach.neuron_bounds); mnist_fc 67 -> 71 of 90 (docs/verify.md, "Hidden layer 1 refined per neuron")
     refine_hidden: int = 1
     refine_after: float = 0.0  # ... once the search is still open this many seconds after it started
+    refine_leaves: int | None = None  # ... each bound's search stops at this many subdomains (None: at 1 s)
 
     def __post_init__(self):
         if self.domain not in reach.DOMAINS:
@@ -77,9 +81,9 @@ class Options:
         if not 0.0 <= self.attack_share <= 1.0 or self.max_leaves < 1:
             raise ValueError(f"attack_share must be in [0, 1] and max_leaves >= 1, got {self.attack_share} and "
                              f"{self.max_leaves}")
-        if self.refine_hidden < 0 or self.refine_after < 0:
-            raise ValueError(f"refine_hidden and refine_after must be >= 0, got {self.refine_hidden} and "
-                             f"{self.refine_after}")
+        if self.refine_hidden < 0 or self.refine_after < 0 or (self.refine_leaves is not None and self.refine_leaves < 1):
+            raise ValueError(f"refine_hidden and refine_after must be >= 0 and refine_leaves None or >= 1, got "
+                             f"{self.refine_hidden}, {self.refine_after} and {self.refine_leaves}")
 
 
 @dataclass
@@ -281,6 +285,8 @@ def decide(model: Model, spec: VnnlibSpec, timeout: float | None = None, options
             relu = {}
             if options.refine_hidden and effective_split(net, box, dom, spl) == "relu":
                 relu = {"refine_hidden": options.refine_hidden, "refine_after": options.refine_after}
+                if options.refine_leaves is not None:  # a budget in subdomains; the time cap then only guards
+                    relu.update(refine_leaves=options.refine_leaves, refine_per_bound=REFINE_LEAVES_CAP_S)
             r = reach.check(net, box, target, dom, timeout=budget, max_leaves=options.max_leaves, split=spl,
                             attack_samples=attack, **relu)
             st = r.stats if isinstance(getattr(r, "stats", None), dict) else {}

@@ -189,8 +189,40 @@ def test_bad_refine_options_are_refused():
     net, box = _case(0)
     prop = _at_most(net, 1e9)
     for bad, words in [({"refine_hidden": -1}, "refine_hidden"), ({"refine_hidden": 1, "refine_per_bound": 0}, "refine"),
-                       ({"refine_hidden": 1, "refine_slack": -0.1}, "refine")]:
+                       ({"refine_hidden": 1, "refine_slack": -0.1}, "refine"),
+                       ({"refine_hidden": 1, "refine_leaves": 0}, "refine_leaves")]:
         with pytest.raises(ValueError, match=words):
             reach.check(net, box, prop, split="relu", **bad)
     with pytest.raises(ValueError, match="ReLU splitting only"):
         reach.check(net, box, prop, split="smear", refine_hidden=1)
+
+
+def test_a_budget_in_subdomains_gives_the_same_bounds_however_slow_the_machine(monkeypatch):
+    """refine_leaves (and a per-bound time that never binds): the refined bounds do not depend on
+    how long each DeepPoly call takes; here every call is made 20 ms slower."""
+    import time as _time
+
+    from reach import neuron_bounds, relu_bab
+
+    net, box = _case(4, (6, 20, 20, 20, 1), 0.4)
+    ex = reach.exact_bounds(net, box, bigm="deeppoly")
+    prop = _at_most(net, float(ex.upper[0]) + 0.02 * float(ex.upper[0] - ex.lower[0]))
+    real_refine, real_bound, got = neuron_bounds.refine_hidden_bounds, relu_bab._bound, []
+
+    def refine(*args, **kwargs):
+        out = real_refine(*args, **kwargs)
+        got.append(out[0])
+        return out
+    monkeypatch.setattr(neuron_bounds, "refine_hidden_bounds", refine)
+    options = dict(split="relu", refine_hidden=2, hidden_after=1, refine_leaves=8, refine_per_bound=60.0)
+    reach.check(net, box, prop, **options)
+
+    def slow(*args, **kwargs):
+        _time.sleep(0.02)
+        return real_bound(*args, **kwargs)
+    monkeypatch.setattr(relu_bab, "_bound", slow)
+    reach.check(net, box, prop, **options)
+    assert len(got) == 2
+    for a, b in zip(*got):
+        if a is not None:
+            assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])

@@ -75,12 +75,17 @@ def test_refine_hidden_reaches_the_relu_search_only(monkeypatch):
     seen = []
 
     def check(net, box, target, domain, *, timeout=None, split=None, **kwargs):
-        seen.append((split, kwargs.get("refine_hidden"), kwargs.get("refine_after")))
+        seen.append((split, kwargs.get("refine_hidden"), kwargs.get("refine_after"), kwargs.get("refine_leaves")))
         return reach.CheckResult("unknown", None, None, None, [], {})
     monkeypatch.setattr(reach, "check", check)
     options = Options(refine_hidden=1, refine_after=5.0)
     decide(*_instance(AUTO_INPUT_DIMS + 2), timeout=10.0, options=options)
     decide(*_instance(AUTO_INPUT_DIMS), timeout=10.0, options=options)
-    assert seen == [("auto", 1, 5.0), ("auto", None, None), ("longest", None, None)]
+    assert seen == [("auto", 1, 5.0, None), ("auto", None, None, None), ("longest", None, None, None)]
+    seen.clear()
+    decide(*_instance(AUTO_INPUT_DIMS + 2), timeout=10.0, options=Options(refine_leaves=1000))
+    assert seen == [("auto", 1, 0.0, 1000)]
     with pytest.raises(ValueError, match="refine_hidden"):
         Options(refine_hidden=-1)
+    with pytest.raises(ValueError, match="refine_leaves"):
+        Options(refine_leaves=0)
