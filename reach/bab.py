@@ -373,9 +373,8 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
     (relu_bab.supplied_bounds). They are trusted, not checked: bounds that miss a value some
     input reaches make the verdict unsound. `refine_hidden=m` (ReLU splitting only; 0, off, by
     default; with `refine_per_bound`, `refine_slack`, `refine_after`, `refine_leaves`:
-    relu_bab.check_relu): once
-    the search is still open after its hidden-layer pass, hidden ReLU layers 1..m get bounds by a
-    search per neuron (reach.neuron_bounds), proved, not trusted."""
+    relu_bab.check_relu): once the search is still open after its hidden-layer pass, hidden ReLU
+    layers 1..m get bounds by a search per neuron (reach.neuron_bounds), proved, not trusted."""
     t0 = time.perf_counter()
     if not isinstance(network, Network):
         raise TypeError(f"check: network must be a reach.Network, got {type(network).__name__}")

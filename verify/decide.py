@@ -294,8 +294,8 @@ def decide(model: Model, spec: VnnlibSpec, timeout: float | None = None, options
             info["domain_boxes"] += int(st.get("domain_boxes", 0))
             if "refine_s" in st:  # the per-neuron bounds (Options.refine_hidden): their seconds, proved / tried
                 info["refine_s"] = round(info.get("refine_s", 0.0) + st["refine_s"], 3)
-                info["refine_proved"] = info.get("refine_proved", 0) + sum(r["proved"] for r in st["refined"])
-                info["refine_tried"] = info.get("refine_tried", 0) + sum(r["tried"] for r in st["refined"])
+                info["refine_proved"] = info.get("refine_proved", 0) + sum(row["proved"] for row in st["refined"])
+                info["refine_tried"] = info.get("refine_tried", 0) + sum(row["tried"] for row in st["refined"])
             if r.verdict == "holds":
                 info["holds"] += 1
                 info["decided_by"].append(f"{dom}/{st.get('split', spl)}")
