@@ -46,7 +46,7 @@ import reach  # noqa: E402
 from bench_vnncomp import start_mnist, write_results  # noqa: E402
 from reach.domains.deeppoly import DeepPoly  # noqa: E402
 from reach.network import Network  # noqa: E402
-from reach.neuron_bounds import attacked_ranges, cut_after  # noqa: E402
+from reach.neuron_bounds import _threshold, attacked_ranges, cut_after  # noqa: E402
 from reach.neuron_bounds import bound_property as _bound_property  # noqa: E402
 from reach.onnx import load_onnx  # noqa: E402
 from reach.box import Box  # noqa: E402
@@ -181,18 +181,10 @@ def refine_layers(net: Network, box: reach.Box, prop: reach.LinearProperty, res:
         for j in torch.nonzero((lo < 0) & (hi > 0)).squeeze(1).tolist():
             row["candidates"] += 1
             cut = cut_after(net, k, slice(j, j + 1))
-            width = float(a_hi[j] - a_lo[j])
             for side in ("upper", "lower"):
-                if side == "upper":
-                    thr = float(a_hi[j]) + slack * width
-                    thr = min(thr, 0.0) if a_hi[j] <= 0 else thr
-                    if thr >= float(hi[j]):
-                        continue
-                else:
-                    thr = float(a_lo[j]) - slack * width
-                    thr = max(thr, 0.0) if a_lo[j] >= 0 else thr
-                    if thr <= float(lo[j]):
-                        continue
+                thr = _threshold(side, float(a_lo[j]), float(a_hi[j]), slack)
+                if (side == "upper" and thr >= float(hi[j])) or (side == "lower" and thr <= float(lo[j])):
+                    continue
                 p = _bound_property(side, thr)
                 s = time.perf_counter()
                 verdict, n = search_within(dom, cut.with_spec(p.C), one, p, given[:k] + [None], timeout)
