@@ -8,8 +8,9 @@ is read from NAME.gz, as VNN-COMP publishes its benchmarks (the CSV names `onnx/
 the file is `onnx/cartpole.onnx.gz`).
 
 Each instance is decided by `verify.decide` under its own hard limit (its listed timeout times
-`timeout_scale`; an answer after the limit is a timeout), with the same guarantees as `verify
-vnnlib`. A broken instance (a missing or malformed file, a model and property that do not fit) is
+`timeout_scale`; an answer after the limit is a timeout; the alarm fires HARD_GRACE_S after it,
+so that a search stopped by its own clock keeps its statistics), with the same guarantees as
+`verify vnnlib`. A broken instance (a missing or malformed file, a model and property that do not fit) is
 an `error` row and the batch goes on; so is a bug, with its traceback on stderr. The process and
 its imports start once, and each model is loaded once for all its instances (a small cache), so
 the per-instance cost is the property's parsing and the search.
@@ -35,7 +36,7 @@ from reach.files import atomic_write_text, read_user_text
 from reach.progress import Pacer, eta_text
 from reach.vnnlib import read_vnnlib
 
-from .decide import BAD_INPUT, Deadline, Decision, Options, decide, load_model, within
+from .decide import BAD_INPUT, HARD_GRACE_S, Deadline, Decision, Options, decide, late_is_timeout, load_model, within
 
 __all__ = ["BatchError", "Instance", "Row", "read_instances", "resolve", "ResultsFile", "run_batch", "summary",
            "summary_table", "RESULT_HEADER", "Progress"]
@@ -237,7 +238,7 @@ def run_batch(instances: list[Instance], root, options: Options | None = None, t
         t0 = time.perf_counter()
         note, decision = "", None
         try:
-            decision = within(limit, _decide_one, models, root, inst, limit, options, t0)
+            decision = within(limit + HARD_GRACE_S, _decide_one, models, root, inst, limit, options, t0)
             verdict = decision.verdict
         except Deadline:
             verdict, note = "timeout", f"time limit {limit:g} s reached"
@@ -249,6 +250,7 @@ def run_batch(instances: list[Instance], root, options: Options | None = None, t
         seconds = time.perf_counter() - t0
         if verdict in ("sat", "unsat") and seconds > limit:  # an answer after the limit is a timeout
             note = f"answered {verdict} after the time limit of {limit:g} s"
+            decision = late_is_timeout(decision, seconds, limit)
             verdict = "timeout"
         if verdict == "error":
             print(f"verify: {inst.model} / {inst.prop} (line {inst.line}): error: {note}", file=sys.stderr)

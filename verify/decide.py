@@ -16,9 +16,12 @@ Bad input (files that do not exist, do not parse or do not fit together) raises 
 `BAD_INPUT`, never a verdict; anything else that is raised is a bug.
 
 Time limits are hard where this runs in the main thread: `within(seconds, fn)` raises an alarm
-(SIGALRM) into whatever is running, loading included, so `decide_vnnlib(..., timeout=T)` returns
-within about T + 0.1 s. Elsewhere only `decide`'s own clock checks (between searches) and
-`reach.check`'s (between rounds) apply.
+(SIGALRM) into whatever is running, loading included. `decide_vnnlib(..., timeout=T)` and
+`verify batch` arm it HARD_GRACE_S after T, so that the search's own clock, which stops it at T
+with its statistics (how many subdomains, bounds refined, ...), normally ends it first; the alarm
+then only catches a call that overruns. They return within about T + 0.6 s, and an answer given
+after T is a timeout. Elsewhere only `decide`'s own clock checks (between searches) and
+`reach.check`'s (between rounds and inside long ones) apply.
 """
 
 from __future__ import annotations
@@ -40,7 +43,8 @@ from reach.onnx import load_onnx
 from reach.vnnlib import VnnlibError, VnnlibSpec, read_vnnlib
 
 __all__ = ["InstanceError", "BAD_INPUT", "Options", "Model", "Decision", "Deadline", "within", "torch_threads",
-           "load_model", "decide", "decide_vnnlib", "recheck_counterexample", "VERDICTS"]
+           "load_model", "decide", "decide_vnnlib", "late_is_timeout", "recheck_counterexample", "VERDICTS",
+           "HARD_GRACE_S"]
 
 VERDICTS = ("sat", "unsat", "timeout", "unknown")
 
@@ -53,6 +57,7 @@ class InstanceError(Exception):
 BAD_INPUT = (InstanceError, NetworkFormatError, VnnlibError, OSError)
 
 
+HARD_GRACE_S = 0.5  # the hard alarm's delay after the limit: the search's own deadline comes first
 REFINE_LEAVES_CAP_S = 10.0  # with Options.refine_leaves: each bound's search's time cap, a guard only
 
 
@@ -331,6 +336,15 @@ def decide_vnnlib(model_path, prop_path, timeout: float | None = None, options: 
     `within`). Bad input raises `BAD_INPUT`."""
     t0 = time.perf_counter()
     try:
-        return within(timeout, _load_and_decide, model_path, prop_path, timeout, options, t0)
+        d = within(timeout and timeout + HARD_GRACE_S, _load_and_decide, model_path, prop_path, timeout, options, t0)
     except Deadline:
         return Decision("timeout", info={"note": f"time limit {timeout} s reached"})
+    return late_is_timeout(d, time.perf_counter() - t0, timeout)
+
+
+def late_is_timeout(d: Decision, seconds: float, timeout: float | None) -> Decision:
+    """`d`, or a timeout (its statistics kept, `info["late"]` naming the verdict) when it was
+    reached after `timeout` seconds: an answer after the limit does not count."""
+    if timeout and d.verdict in ("sat", "unsat") and seconds > timeout:
+        return Decision("timeout", info={**d.info, "late": d.verdict})
+    return d

@@ -9,11 +9,13 @@ import io
 import os
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
 import reach
-from verify.batch import RESULT_HEADER, Progress
+from verify.batch import RESULT_HEADER, Progress, read_instances, run_batch
+from verify.decide import HARD_GRACE_S, Options, decide_vnnlib
 from verify.cli import main
 
 from tests.verify.conftest import tiny_onnx, tiny_property
@@ -104,6 +106,36 @@ def test_a_slow_instance_is_a_timeout_row_at_its_limit_and_the_next_one_is_decid
     assert slow[2] == "timeout" and slow[4] == "1" and 1.0 <= float(slow[3]) < 2.0  # 4 s x 0.25, hard
     assert "time limit 1 s reached" in slow[5]
     assert (unsat[2], sat[2]) == ("unsat", "sat")  # no alarm left behind to cut these short
+
+
+def overrunning_check(monkeypatch, verdict):
+    """reach.check answering `verdict` 0.2 s after its own time budget on the SLOW property, as a
+    search stopped by its own clock (or a last DeepPoly call that overruns) does."""
+    real = reach.check
+
+    def check(net, box, target, *args, timeout=None, **kwargs):
+        if float(target.b[0][0]) != -SLOW:
+            return real(net, box, target, *args, timeout=timeout, **kwargs)
+        time.sleep(timeout + 0.2)
+        return SimpleNamespace(verdict=verdict, counterexample=None, stats={"leaves": 7, "stopped": "timeout"})
+
+    monkeypatch.setattr(reach, "check", check)
+
+
+@pytest.mark.parametrize("answer, late", [("unknown", None), ("holds", "unsat")])
+def test_a_search_stopped_by_its_own_clock_is_a_timeout_that_keeps_its_statistics(bench, monkeypatch, answer, late):
+    """The alarm fires HARD_GRACE_S after the limit: the search's own return comes first, so the
+    timeout row carries how far it got; an answer after the limit is still a timeout."""
+    overrunning_check(monkeypatch, answer)
+    inst = write_instances(bench, ["onnx/tiny.onnx,vnnlib/slow.vnnlib,1"])
+    t0 = time.perf_counter()
+    (row,) = run_batch(read_instances(inst), bench, Options(attack_share=0.0))
+    assert row.verdict == "timeout" and 1.0 <= row.seconds < 1.0 + HARD_GRACE_S + 0.1
+    assert time.perf_counter() - t0 < 1.0 + HARD_GRACE_S + 0.5
+    assert row.decision is not None and row.decision.info["leaves"] == 7
+    assert row.decision.info.get("late") == late
+    d = decide_vnnlib(bench / "onnx" / "tiny.onnx.gz", bench / "vnnlib" / "slow.vnnlib", 1.0, Options(attack_share=0.0))
+    assert d.verdict == "timeout" and d.info["leaves"] == 7 and d.info.get("late") == late
 
 
 def test_each_row_is_on_disk_before_the_next_instance_starts(bench, tmp_path, monkeypatch, capsys):
