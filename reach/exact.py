@@ -20,6 +20,11 @@ raises ValueError, because the MILP's cost can double with every binary.
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import os
+import sys
+
 import numpy as np
 import torch
 
@@ -29,6 +34,38 @@ from .network import Network
 __all__ = ["ExactBox", "exact_bounds", "MAX_UNSTABLE"]
 
 MAX_UNSTABLE = 200
+
+
+@contextlib.contextmanager
+def _stdout_fd_silenced():
+    """File descriptor 1 sent to /dev/null for the duration: HiGHS's C++ code prints some
+    messages with printf whatever its log options (e.g. "degeneracy? not possible to find
+    non-active constraint to leave basis", HiGHS issue 2734, fixed only in later releases), and a
+    reference tool must not write into a caller's stdout (a CSV, a VNN-COMP result). C's stdio
+    buffer is flushed before fd 1 comes back, so nothing printed inside leaks out later.
+    Process-wide while it lasts: another thread's stdout is hidden too (exact_bounds is a
+    reference for tests and studies, never on a path that prints)."""
+    libc = None
+    with contextlib.suppress(OSError, AttributeError, TypeError):
+        libc = ctypes.CDLL(None)
+    with contextlib.suppress(AttributeError, ValueError, OSError):
+        sys.stdout.flush()
+    try:
+        saved = os.dup(1)
+    except OSError:  # no fd 1 to protect
+        yield
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        if libc is not None:
+            with contextlib.suppress(AttributeError, OSError):
+                libc.fflush(None)
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
 
 
 class ExactBox(Box):
@@ -158,7 +195,8 @@ def exact_bounds(network: Network, box: Box, *, max_unstable: int = MAX_UNSTABLE
         for s, sign in enumerate((1.0, -1.0)):
             c = np.zeros(nvar)
             c[x_idx] = sign * W[j]
-            r = milp(c, constraints=cons, integrality=integ, bounds=Bounds(lb, ub), options=options)
+            with _stdout_fd_silenced():  # and prints some lines even with disp off
+                r = milp(c, constraints=cons, integrality=integ, bounds=Bounds(lb, ub), options=options)
             if r.status != 0 or r.x is None:
                 raise RuntimeError(f"exact_bounds: HiGHS did not solve output {j} ({'min' if s == 0 else 'max'}): {r.message}")
             x = torch.from_numpy(r.x[: n_in].copy())

@@ -86,3 +86,29 @@ def test_highs_prints_nothing(capfd):
         reach.exact_bounds(net, box, bigm="deeppoly", time_limit=1e-9)
     out, err = capfd.readouterr()
     assert out == "" and err == ""
+
+
+def test_a_line_highs_prints_whatever_its_options_stays_off_stdout(capfd, monkeypatch):
+    """Some HiGHS releases printf debug lines with every log option off (HiGHS issue 2734:
+    "degeneracy? not possible to find non-active constraint to leave basis"); the stand-in
+    solver prints one from Python at fd 1 and one from C, and neither reaches stdout."""
+    import ctypes
+    import os
+
+    import scipy.optimize
+
+    real, libc = scipy.optimize.milp, ctypes.CDLL(None)
+
+    def noisy(*args, **kwargs):
+        os.write(1, b"degeneracy? from fd 1\n")
+        libc.printf(b"degeneracy? from C stdio\n")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(scipy.optimize, "milp", noisy)
+    net, box = random_net([2, 6, 1], 0), random_box(2, 0)
+    print("before", flush=True)
+    ex = reach.exact_bounds(net, box, bigm="deeppoly")
+    print("after", flush=True)
+    out, err = capfd.readouterr()
+    assert out == "before\nafter\n" and err == ""
+    assert (ex.lower <= ex.upper).all()
