@@ -148,12 +148,14 @@ def refine_hidden_bounds(net: Network, spec: Network, input_box: Box, known: lis
                         lo[j] = thr
             if row["stopped"]:
                 break
-        # the later layers over the refined bounds (sound for any of them: tighten_hidden intersects)
-        later = tighten_hidden(dom, spec, input_box, dom.run(spec, one, given=given).layer_bounds, iters,
-                               deadline=deadline)
-        for m in relu:
-            if m > k:
-                given[m] = (torch.maximum(given[m][0], later[m][0]), torch.minimum(given[m][1], later[m][1]))
+        # the later layers over the refined bounds (sound for any of them: tighten_hidden intersects);
+        # with nothing proved the bounds are the ones `known` was tightened from: nothing to redo
+        if row["proved"]:
+            later = tighten_hidden(dom, spec, input_box, dom.run(spec, one, given=given).layer_bounds, iters,
+                                   deadline=deadline)
+            for m in relu:
+                if m > k:
+                    given[m] = (torch.maximum(given[m][0], later[m][0]), torch.minimum(given[m][1], later[m][1]))
         row["unstable_after"] = [int(((given[m][0] < 0) & (given[m][1] > 0)).sum()) for m in relu]
         row["seconds"] = round(time.perf_counter() - t, 3)
         out.append(row)
