@@ -239,7 +239,7 @@ def main(argv=None) -> int:
     ap.add_argument("--refine-after", type=float, default=Options.refine_after, metavar="S",
                     help=f"decide.Options.refine_after (default {Options.refine_after:g}, verify's)")
     ap.add_argument("--refine-leaves", type=int, default=Options.refine_leaves, metavar="N",
-                    help="verify's --refine-leaves (default: none, each bound's search stops at 1 s)")
+                    help=f"verify's --refine-leaves (default {Options.refine_leaves}, verify's; 0: 1 s per bound)")
     ap.add_argument("--attack", type=int, default=1000, help="random inputs per input box against each unsat")
     ap.add_argument("--threads", type=int, default=1, help="torch threads, as verify's --threads (default 1)")
     ap.add_argument("--out", help="JSON (default benchmarks/results/vnncomp_BENCHMARK.json)")

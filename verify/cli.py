@@ -643,9 +643,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="ReLU splitting: once the search is still open after its hidden-layer pass, hidden "
                             "layers 1..M (the second ReLU layer on) get bounds by a sound search per neuron "
                             "(default 1; 0: off; docs/verify.md)")
-        q.add_argument("--refine-leaves", type=_positive_int, default=None, metavar="N",
-                       help="with --refine-hidden: each bound's search stops at N subdomains instead of 1 s "
-                            "(reproducible whatever the load; default: 1 s)")
+        q.add_argument("--refine-leaves", type=_count, default=1000, metavar="N",
+                       help="with --refine-hidden: each bound's search stops at N subdomains, reproducible "
+                            "whatever the load (default 1000; 0: at 1 s of wall time instead)")
         q.add_argument("--threads", type=_positive_int, default=1,
                        help="torch threads for the search (default 1: faster on these small networks, see "
                             "docs/verify.md, Threads)")

@@ -70,10 +70,12 @@ class Options:
     max_leaves: int = 1_000_000  # leaves (input splitting) or subdomains (relu) per input box
     attack_share: float = 0.2  # share of each box's time for the falsification-minded second run (input splitting)
     # ReLU splitting: hidden layer 1 (the second ReLU layer) gets bounds by a search per neuron
-    # (reach.neuron_bounds); mnist_fc 67 -> 71 of 90 (docs/verify.md, "Hidden layer 1 refined per neuron")
+    # (reach.neuron_bounds); mnist_fc 67 -> 72 of 90 (docs/verify.md, "Hidden layer 1 refined per neuron")
     refine_hidden: int = 1
     refine_after: float = 0.0  # ... once the search is still open this many seconds after it started
-    refine_leaves: int | None = None  # ... each bound's search stops at this many subdomains (None: at 1 s)
+    # ... each bound's search stops at this many subdomains, a budget the load does not move (0: at 1 s
+    # of wall time instead; 256x4 at 7497f25: 26 of 30 against 25, "A budget per bound in subdomains")
+    refine_leaves: int = 1000
 
     def __post_init__(self):
         if self.domain not in reach.DOMAINS:
@@ -86,8 +88,8 @@ class Options:
         if not 0.0 <= self.attack_share <= 1.0 or self.max_leaves < 1:
             raise ValueError(f"attack_share must be in [0, 1] and max_leaves >= 1, got {self.attack_share} and "
                              f"{self.max_leaves}")
-        if self.refine_hidden < 0 or self.refine_after < 0 or (self.refine_leaves is not None and self.refine_leaves < 1):
-            raise ValueError(f"refine_hidden and refine_after must be >= 0 and refine_leaves None or >= 1, got "
+        if self.refine_hidden < 0 or self.refine_after < 0 or self.refine_leaves < 0:
+            raise ValueError(f"refine_hidden, refine_after and refine_leaves must be >= 0, got "
                              f"{self.refine_hidden}, {self.refine_after} and {self.refine_leaves}")
 
 
@@ -290,7 +292,7 @@ def decide(model: Model, spec: VnnlibSpec, timeout: float | None = None, options
             relu = {}
             if options.refine_hidden and effective_split(net, box, dom, spl) == "relu":
                 relu = {"refine_hidden": options.refine_hidden, "refine_after": options.refine_after}
-                if options.refine_leaves is not None:  # a budget in subdomains; the time cap then only guards
+                if options.refine_leaves:  # a budget in subdomains; the time cap then only guards
                     relu.update(refine_leaves=options.refine_leaves, refine_per_bound=REFINE_LEAVES_CAP_S)
             r = reach.check(net, box, target, dom, timeout=budget, max_leaves=options.max_leaves, split=spl,
                             attack_samples=attack, **relu)

@@ -70,7 +70,7 @@ def test_a_boolean_is_not_read_as_a_number_in_a_box(run_dir, capsys, box):
     (["vnnlib", "M", "P", "--split", "middle"], "--split: unknown split 'middle'; choose one of"),
     (["vnnlib", "M", "P", "--refine-hidden", "-1"], "--refine-hidden: expected a whole number >= 0, got '-1'"),
     (["batch", "I.csv", "--refine-hidden", "x"], "--refine-hidden: expected a whole number, got 'x'"),
-    (["vnnlib", "M", "P", "--refine-leaves", "0"], "--refine-leaves: expected a whole number >= 1, got '0'"),
+    (["vnnlib", "M", "P", "--refine-leaves", "-1"], "--refine-leaves: expected a whole number >= 0, got '-1'"),
     (["batch", "I.csv", "--timeout-scale", "0"], "--timeout-scale: expected a finite factor > 0, got '0'"),
     (["batch", "I.csv", "--timeout-scale", "inf"], "--timeout-scale: expected a finite factor > 0, got 'inf'"),
 ])

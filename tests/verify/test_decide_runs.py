@@ -81,11 +81,11 @@ def test_refine_hidden_reaches_the_relu_search_only(monkeypatch):
     options = Options(refine_hidden=1, refine_after=5.0)
     decide(*_instance(AUTO_INPUT_DIMS + 2), timeout=10.0, options=options)
     decide(*_instance(AUTO_INPUT_DIMS), timeout=10.0, options=options)
-    assert seen == [("auto", 1, 5.0, None), ("auto", None, None, None), ("longest", None, None, None)]
+    assert seen == [("auto", 1, 5.0, 1000), ("auto", None, None, None), ("longest", None, None, None)]
     seen.clear()
-    decide(*_instance(AUTO_INPUT_DIMS + 2), timeout=10.0, options=Options(refine_leaves=1000))
-    assert seen == [("auto", 1, 0.0, 1000)]
+    decide(*_instance(AUTO_INPUT_DIMS + 2), timeout=10.0, options=Options(refine_leaves=0))
+    assert seen == [("auto", 1, 0.0, None)]  # 0: reach's time budget per bound
     with pytest.raises(ValueError, match="refine_hidden"):
         Options(refine_hidden=-1)
     with pytest.raises(ValueError, match="refine_leaves"):
-        Options(refine_leaves=0)
+        Options(refine_leaves=-1)
