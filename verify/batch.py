@@ -10,8 +10,8 @@ the file is `onnx/cartpole.onnx.gz`).
 Each instance is decided by `verify.decide` under its own hard limit (its listed timeout times
 `timeout_scale`; an answer after the limit is a timeout; the alarm fires HARD_GRACE_S after it,
 so that a search stopped by its own clock keeps its statistics), with the same guarantees as
-`verify vnnlib`. A broken instance (a missing or malformed file, a model and property that do not fit) is
-an `error` row and the batch goes on; so is a bug, with its traceback on stderr. The process and
+`verify vnnlib`. A broken instance (a missing or malformed file, a model and property that do
+not fit) is an `error` row and the batch goes on; so is a bug, with its traceback on stderr. The process and
 its imports start once, and each model is loaded once for all its instances (a small cache), so
 the per-instance cost is the property's parsing and the search.
 
