@@ -10,7 +10,10 @@ starts, so values some input reaches, inside the true range) widened by `slack` 
 or 0 where the attacks never see the neuron take that sign (a proof then makes it stable). A try is
 a ReLU search (`prove`: check_relu on the network cut after the neuron, the other side of the
 threshold unsafe, the earlier layers' refined bounds given, `per_bound` seconds); a proved bound
-replaces the old one, an unproved one leaves it. The attacks only choose the thresholds, so the
+replaces the old one, an unproved one leaves it. The side the attacks see the neuron on is tried
+first, and a proof that makes the neuron stable ends its tries: an inactive ReLU is 0 and an active
+one the identity whatever the other bound, which no later relaxation reads (on mnist_fc most
+neurons are seen on one side only: up to half the tries saved). The attacks only choose the thresholds, so the
 bounds are sound whatever they find. Then the later layers' bounds are tightened again over the
 refined ones (`tighten_hidden`).
 
@@ -122,7 +125,7 @@ def refine_hidden_bounds(net: Network, spec: Network, input_box: Box, known: lis
     for i in layers:
         k = relu[i]
         t = time.perf_counter()
-        row = {"hidden_layer": i, "candidates": 0, "tried": 0, "proved": 0, "stopped": None}
+        row = {"hidden_layer": i, "candidates": 0, "tried": 0, "proved": 0, "stabilised": 0, "stopped": None}
         lo, hi = given[k][0][0], given[k][1][0]
         row["unstable_before"] = int(((lo < 0) & (hi > 0)).sum())
         a_lo, a_hi = attacked_ranges(net, input_box, k, gen=gen, **(attack or {}))
@@ -131,7 +134,8 @@ def refine_hidden_bounds(net: Network, spec: Network, input_box: Box, known: lis
         for j in torch.nonzero((lo < 0) & (hi > 0)).squeeze(1).tolist():
             row["candidates"] += 1
             cut = cut_after(net, k, slice(j, j + 1))
-            for side in ("upper", "lower"):
+            # the side the attacks see the neuron on first: a proof there may make it stable
+            for side in ("lower", "upper") if float(a_lo[j]) >= 0 else ("upper", "lower"):
                 thr = _threshold(side, float(a_lo[j]), float(a_hi[j]), slack)
                 if (side == "upper" and thr >= float(hi[j])) or (side == "lower" and thr <= float(lo[j])):
                     continue  # no tighter than what is known
@@ -146,6 +150,9 @@ def refine_hidden_bounds(net: Network, spec: Network, input_box: Box, known: lis
                         hi[j] = thr
                     else:
                         lo[j] = thr
+                    if (side == "upper" and thr <= 0) or (side == "lower" and thr >= 0):
+                        row["stabilised"] += 1
+                        break  # stable now: its ReLU is 0 or the identity, its other bound is never used
             if row["stopped"]:
                 break
         # the later layers over the refined bounds (sound for any of them: tighten_hidden intersects);

@@ -303,9 +303,9 @@ def decide(model: Model, spec: VnnlibSpec, timeout: float | None = None, options
                 info["refine_s"] = round(info.get("refine_s", 0.0) + st["refine_s"], 3)
                 info["refine_proved"] = info.get("refine_proved", 0) + sum(row["proved"] for row in st["refined"])
                 info["refine_tried"] = info.get("refine_tried", 0) + sum(row["tried"] for row in st["refined"])
+                keys = ("hidden_layer", "proved", "tried", "stabilised", "candidates", "seconds", "stopped")
                 info.setdefault("refine_layers", []).extend(  # per hidden layer: how far the tries got
-                    {k: row.get(k) for k in ("hidden_layer", "proved", "tried", "candidates", "seconds", "stopped")}
-                    for row in st["refined"])
+                    {k: row.get(k) for k in keys} for row in st["refined"])
             if r.verdict == "holds":
                 info["holds"] += 1
                 info["decided_by"].append(f"{dom}/{st.get('split', spl)}")

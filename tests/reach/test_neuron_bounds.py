@@ -96,6 +96,42 @@ def test_a_planted_prover_that_proves_every_bound_is_caught():
     assert caught >= 2, caught
 
 
+def test_a_neuron_a_proof_makes_stable_gets_no_second_try():
+    """The side the attacks see a neuron on is tried first; once proved, that bound makes it
+    stable (its ReLU 0 or the identity), so its other bound is not tried and stays as it was.
+    With a prover that proves everything: one try per neuron seen on one side, two otherwise."""
+    from reach.neuron_bounds import _threshold
+
+    net, box = _case(2, (5, 20, 20, 20, 3), 1.5)  # 6 of hidden layer 1's 20 unstable neurons seen on one side
+    spec, dom, known = _start(net, box)
+    calls = []
+
+    def planted(cut, prop, hidden, seconds):
+        sign, b = float(prop.C.reshape(-1)[0]), float(prop.b[0].reshape(-1)[0])  # unsafe: sign * z <= b
+        calls.append(("upper", -b) if sign < 0 else ("lower", b))
+        return True
+
+    refined, (row,) = refine_hidden_bounds(net, spec, box, known, [1], planted, dom=dom, iters=5, attack=ATTACK)
+    k = [m for m, layer in enumerate(spec.layers) if layer.relu][1]
+    a_lo, a_hi = attacked_ranges(net, box, k, gen=torch.Generator().manual_seed(0), **ATTACK)
+    lo, hi = known[k][0][0], known[k][1][0]
+    expected, one_sided = [], 0
+    for j in torch.nonzero((lo < 0) & (hi > 0)).squeeze(1).tolist():
+        order = ("lower", "upper") if a_lo[j] >= 0 else ("upper", "lower")
+        tries = [(side, _threshold(side, float(a_lo[j]), float(a_hi[j]), 0.1)) for side in order]
+        tries = [(side, t) for side, t in tries if (t < hi[j] if side == "upper" else t > lo[j])]
+        if a_hi[j] <= 0 or a_lo[j] >= 0:
+            one_sided += 1
+            tries = tries[:1]
+            side, t = tries[0]
+            got = float(refined[k][0][0, j]), float(refined[k][1][0, j])
+            assert got == ((float(lo[j]), t) if side == "upper" else (t, float(hi[j])))  # the other bound untouched
+        expected += tries
+    assert one_sided >= 3 and row["stabilised"] == one_sided and row["tried"] == len(calls)
+    assert [c[0] for c in calls] == [e[0] for e in expected]
+    assert [c[1] for c in calls] == pytest.approx([e[1] for e in expected], rel=1e-12, abs=1e-12)
+
+
 @settings(max_examples=examples(20), deadline=None)
 @given(network_and_box(min_depth=3, max_depth=4, max_width=10, max_input_dim=5), st.integers(0, 2**31 - 1),
        st.sampled_from([torch.float64, torch.float32]), st.booleans())

@@ -95,10 +95,11 @@ def test_the_refinement_s_rows_per_hidden_layer_reach_the_decision_info(monkeypa
     """What reach.check reports of its per-neuron bounds (stats "refined": one row per hidden
     layer) is summed and kept per layer in the decision's info, timeouts included: where a hard
     instance spent its time."""
-    rows = [{"hidden_layer": 1, "candidates": 40, "tried": 70, "proved": 60, "stopped": None, "seconds": 12.5,
-             "attack_s": 0.4, "unstable_before": 40, "unstable_after": [0, 12, 30]},
-            {"hidden_layer": 2, "candidates": 30, "tried": 20, "proved": 5, "stopped": "deadline", "seconds": 30.0,
-             "attack_s": 0.5, "unstable_before": 30, "unstable_after": [0, 12, 28]}]
+    common = {"attack_s": 0.4, "unstable_before": 40, "unstable_after": [0, 12, 30]}
+    rows = [{"hidden_layer": 1, "candidates": 40, "tried": 70, "proved": 60, "stabilised": 25, "stopped": None,
+             "seconds": 12.5, **common},
+            {"hidden_layer": 2, "candidates": 30, "tried": 20, "proved": 5, "stabilised": 4, "stopped": "deadline",
+             "seconds": 30.0, **common}]
 
     def check(net, box, target, domain, **kwargs):
         return reach.CheckResult("unknown", None, None, None, [], {"leaves": 9, "refine_s": 42.5, "refined": rows})
@@ -106,5 +107,7 @@ def test_the_refinement_s_rows_per_hidden_layer_reach_the_decision_info(monkeypa
     d = decide(*_instance(AUTO_INPUT_DIMS + 2), timeout=0.5, options=Options(refine_hidden=2))
     assert (d.info["refine_s"], d.info["refine_proved"], d.info["refine_tried"]) == (42.5, 65, 90)
     assert d.info["refine_layers"] == [
-        {"hidden_layer": 1, "proved": 60, "tried": 70, "candidates": 40, "seconds": 12.5, "stopped": None},
-        {"hidden_layer": 2, "proved": 5, "tried": 20, "candidates": 30, "seconds": 30.0, "stopped": "deadline"}]
+        {"hidden_layer": 1, "proved": 60, "tried": 70, "stabilised": 25, "candidates": 40, "seconds": 12.5,
+         "stopped": None},
+        {"hidden_layer": 2, "proved": 5, "tried": 20, "stabilised": 4, "candidates": 30, "seconds": 30.0,
+         "stopped": "deadline"}]
