@@ -12,9 +12,9 @@ a ReLU search (`prove`: check_relu on the network cut after the neuron, the othe
 threshold unsafe, the earlier layers' refined bounds given, `per_bound` seconds); a proved bound
 replaces the old one, an unproved one leaves it. The side the attacks see the neuron on is tried
 first, and a proof that makes the neuron stable ends its tries: an inactive ReLU is 0 and an active
-one the identity whatever the other bound, which no later relaxation reads (on mnist_fc most
-neurons are seen on one side only: up to half the tries saved). The attacks only choose the thresholds, so the
-bounds are sound whatever they find. Then the later layers' bounds are tightened again over the
+one the identity whatever the other bound, which no later relaxation reads (mnist_fc at 2eae55a:
+17% fewer tries, 10% less time). The attacks only choose the thresholds, so the bounds are sound
+whatever they find. Then the later layers' bounds are tightened again over the
 refined ones (`tighten_hidden`).
 
 This is the per-neuron, MILP-grade intermediate bound that alpha-beta-CROWN's mnist_fc
