@@ -40,7 +40,7 @@ from .domains import get_domain
 from .network import Network
 from .property import LinearProperty
 from .domains.deeppoly import DeepPoly
-from .relu_bab import check_relu, flat_hidden, hidden_widths, per_layer, relu_batch_size
+from .relu_bab import FRONTIER_BYTES, check_relu, flat_hidden, hidden_widths, per_layer, relu_batch_size
 
 __all__ = ["check", "CheckResult", "effective_split", "split_by_ratio", "RatioResult", "SPLITS", "CHECK_SPLITS",
            "AUTO_INPUT_DIMS", "RATIO_DENOMINATORS"]
@@ -48,7 +48,6 @@ __all__ = ["check", "CheckResult", "effective_split", "split_by_ratio", "RatioRe
 SPLITS = ("longest", "smear", "sb")  # input-splitting heuristics
 CHECK_SPLITS = SPLITS + ("input", "relu", "auto")  # what check(split=) accepts: "input" is "smear"
 AUTO_INPUT_DIMS = 10  # split="auto": input splitting up to this many splittable inputs, ReLU splitting above
-_FRONTIER_BYTES = 1 << 28  # default max_frontier: open leaves holding at most this much (256 MB)
 RATIO_DENOMINATORS = ("reached", "goal")  # split_by_ratio's tau1 test: over V(R) or over V(T)
 
 
@@ -342,8 +341,8 @@ RELU_DOMAINS = ("deeppoly", "deeppoly-native")  # the domains ReLU splitting can
 def check(network: Network, input_box: Box, target: Box | LinearProperty, domain: str = "deeppoly", *,
           split: str = "smear", max_leaves: int = 4096, timeout: float | None = None, batch_size: int | None = None,
           split_dims: Sequence[int] | None = None, attack_samples: int = 64, seed: int = 0,
-          max_frontier: int | None = None, combine_rows: bool = True, inherit_bounds: bool = True,
-          **domain_options) -> CheckResult:
+          max_frontier: int | None = None, frontier_bytes: int = FRONTIER_BYTES, combine_rows: bool = True,
+          inherit_bounds: bool = True, **domain_options) -> CheckResult:
     """Decide whether every output of `network` on `input_box` lies in `target` (a Box: the
     outputs must stay inside it; or a LinearProperty: no output may enter its unsafe set).
 
@@ -351,7 +350,8 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
     only with a counterexample that is inside the input box and unsafe when the network runs in
     float64 *and* in float32; otherwise "unknown" once `max_leaves` leaves or `timeout` seconds
     are spent, or the open frontier would pass `max_frontier` leaves (default: what fits in
-    256 MB). Deterministic for a given `seed` (the timeout aside).
+    `frontier_bytes`, 256 MB unless given; what each open leaf or subdomain holds is counted,
+    e.g. 88 kB per ReLU subdomain of a 9-row property on 784-256x6-10). Deterministic for a given `seed` (the timeout aside).
 
     `split`: an input-splitting heuristic (SPLITS; "input" is "smear"), "relu" (branch on ReLU
     phases, deeppoly only: reach.relu_bab; `leaves` is then the input box alone, with the
@@ -389,9 +389,10 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
         raise TypeError(f"check: target must be a reach.Box or a LinearProperty, got {type(target).__name__}")
     if split not in CHECK_SPLITS:
         raise ValueError(f"check: unknown split heuristic {split!r}; choose one of {', '.join(CHECK_SPLITS)}")
-    if max_leaves < 1 or (batch_size is not None and batch_size < 1) or (max_frontier is not None and max_frontier < 2):
-        raise ValueError(f"check: max_leaves and batch_size must be >= 1 and max_frontier >= 2, got {max_leaves}, "
-                         f"{batch_size} and {max_frontier}")
+    if max_leaves < 1 or (batch_size is not None and batch_size < 1) or (max_frontier is not None and max_frontier < 2) \
+            or frontier_bytes < 1:
+        raise ValueError(f"check: max_leaves, batch_size and frontier_bytes must be >= 1 and max_frontier >= 2, got "
+                         f"{max_leaves}, {batch_size}, {frontier_bytes} and {max_frontier}")
     dtype = domain_options.pop("dtype", torch.float64)
     if dtype not in (torch.float32, torch.float64):
         raise ValueError(f"check: dtype must be torch.float32 or torch.float64, got {dtype!r}")
@@ -407,7 +408,7 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
             domain_options = {**domain_options, "native": True}
         verdict, cex, cex_out, stats = check_relu(network, input_box, prop, falsifier, max_leaves=max_leaves,
                                                   max_frontier=max_frontier, timeout=timeout, batch_size=batch_size,
-                                                  t0=t0, dtype=dtype, **domain_options)
+                                                  t0=t0, frontier_bytes=frontier_bytes, dtype=dtype, **domain_options)
         stats["split"] = "relu"
         stats["seconds"] = time.perf_counter() - t0
         whole = Box(input_box.lower.unsqueeze(0), input_box.upper.unsqueeze(0), _check=False)
@@ -423,7 +424,7 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
     H = sum(hidden_widths(network))
     inherit = inherit_bounds and isinstance(dom, DeepPoly) and H > 0
     if max_frontier is None:  # lower and upper in float64, with `inherit` the parents' hidden bounds in float32
-        max_frontier = max(2, _FRONTIER_BYTES // (16 * network.input_dim + (8 * H if inherit else 0)))
+        max_frontier = max(2, frontier_bytes // (16 * network.input_dim + (8 * H if inherit else 0)))
     spec = network.with_spec(prop.C)  # bound the property's rows directly (tighter than y, then C y)
     d = prop.d
 

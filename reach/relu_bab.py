@@ -464,7 +464,11 @@ def _subresult(res, mask):
     return _Sub([(l[mask], u[mask]) for l, u in res.layer_bounds])
 
 
-def default_max_frontier(network: Network, budget_bytes: int = 1 << 28, rows: int = 0, inherit: bool = False) -> int:
+FRONTIER_BYTES = 1 << 28  # default memory for the open frontier (256 MB), both searches; check(frontier_bytes=)
+
+
+def default_max_frontier(network: Network, budget_bytes: int = FRONTIER_BYTES, rows: int = 0,
+                         inherit: bool = False) -> int:
     """Open subdomains kept at most: `budget_bytes` of int8 phase vectors, with `rows` > 0
     (the property's rows) of the warm starts they carry (float32 slopes (H) and multipliers
     (rows x H)), and with `inherit` of their parents' float64 bounds (2 H)."""
@@ -554,7 +558,8 @@ def _refined(network, spec, input_box, known, layers, dom, domain_options, stats
 
 def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier, *, max_leaves: int,
                max_frontier: int | None, timeout: float | None, batch_size: int | None, t0: float,
-               optimise: int = 40, optimise_hidden: int = 20, hidden_after: int = HIDDEN_AFTER, warm_start: bool = True,
+               frontier_bytes: int = FRONTIER_BYTES, optimise: int = 40, optimise_hidden: int = 20,
+               hidden_after: int = HIDDEN_AFTER, warm_start: bool = True,
                inherit_bounds: bool = True, scores: str = "combined", beta_hidden: int = 0, beta_every: int = 5,
                hidden_bounds=None, refine_hidden: int = 0, refine_per_bound: float = 1.0, refine_slack: float = 0.1,
                refine_after: float = 0.0, refine_leaves: int | None = None, **domain_options):
@@ -604,7 +609,7 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
     warm_start = warm_start and optimise > 0
     R = prop.C.shape[0]
     if max_frontier is None:
-        cap = default_max_frontier(network, rows=R if warm_start else 0, inherit=inherit_bounds)
+        cap = default_max_frontier(network, frontier_bytes, rows=R if warm_start else 0, inherit=inherit_bounds)
     else:
         cap = max_frontier
     B_max = relu_batch_size(spec, native=dom.native) if batch_size is None else batch_size

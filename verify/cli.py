@@ -503,7 +503,8 @@ def _decide_options(args):
 
     try:
         return Options(domain=args.domain, split=args.split, max_leaves=args.max_leaves, attack_share=args.attack_share,
-                       refine_hidden=args.refine_hidden, refine_leaves=args.refine_leaves)
+                       refine_hidden=args.refine_hidden, refine_leaves=args.refine_leaves,
+                       frontier_mb=args.frontier_mb)
     except ValueError as e:
         raise InputError(str(e)) from None
 
@@ -527,9 +528,20 @@ def cmd_vnnlib(args) -> int:
     if args.result:
         _write_result(args.result, text)
     sys.stdout.write(text)
+    if d.verdict == "unknown" and d.info.get("stopped"):
+        print(f"verify: unknown: {_why_open(d.info['stopped'], args)}", file=sys.stderr)
     if args.verbose:
         print(f"; {json.dumps(d.info)}", file=sys.stderr)
     return {"unsat": EXIT_HOLDS, "sat": EXIT_VIOLATED}.get(d.verdict, EXIT_UNKNOWN)
+
+
+def _why_open(stopped: list, args) -> str:
+    """What ended the searches that left an instance open, in words, with the option that moves it."""
+    words = {"max_frontier": f"its open subdomains filled --frontier-mb {args.frontier_mb} MB",
+             "max_leaves": f"it reached --max-leaves {args.max_leaves}",
+             "nothing to split": "a subdomain with every unstable neuron fixed stayed unproved",
+             "timeout": "its share of the time ran out"}
+    return "; ".join(dict.fromkeys(f"a search stopped: {words.get(s, s)}" for s in stopped))
 
 
 def _write_result(path: str, text: str) -> None:
@@ -646,6 +658,9 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--refine-leaves", type=_count, default=1000, metavar="N",
                        help="with --refine-hidden: each bound's search stops at N subdomains, reproducible "
                             "whatever the load (default 1000; 0: at 1 s of wall time instead)")
+        q.add_argument("--frontier-mb", type=_positive_int, default=256, metavar="MB",
+                       help="memory for one search's open leaves or subdomains; reaching it ends the search "
+                            "with unknown (default 256)")
         q.add_argument("--threads", type=_positive_int, default=1,
                        help="torch threads for the search (default 1: faster on these small networks, see "
                             "docs/verify.md, Threads)")

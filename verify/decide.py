@@ -76,6 +76,7 @@ class Options:
     # ... each bound's search stops at this many subdomains, a budget the load does not move (0: at 1 s
     # of wall time instead; 256x4 at 7497f25: 26 of 30 against 25, "A budget per bound in subdomains")
     refine_leaves: int = 1000
+    frontier_mb: int = 256  # memory for the open leaves or subdomains of one search (reach.check's frontier_bytes)
 
     def __post_init__(self):
         if self.domain not in reach.DOMAINS:
@@ -88,6 +89,8 @@ class Options:
         if not 0.0 <= self.attack_share <= 1.0 or self.max_leaves < 1:
             raise ValueError(f"attack_share must be in [0, 1] and max_leaves >= 1, got {self.attack_share} and "
                              f"{self.max_leaves}")
+        if self.frontier_mb < 1:
+            raise ValueError(f"frontier_mb must be >= 1 (megabytes), got {self.frontier_mb}")
         if self.refine_hidden < 0 or self.refine_after < 0 or self.refine_leaves < 0:
             raise ValueError(f"refine_hidden, refine_after and refine_leaves must be >= 0, got "
                              f"{self.refine_hidden}, {self.refine_after} and {self.refine_leaves}")
@@ -295,7 +298,7 @@ def decide(model: Model, spec: VnnlibSpec, timeout: float | None = None, options
                 if options.refine_leaves:  # a budget in subdomains; the time cap then only guards
                     relu.update(refine_leaves=options.refine_leaves, refine_per_bound=REFINE_LEAVES_CAP_S)
             r = reach.check(net, box, target, dom, timeout=budget, max_leaves=options.max_leaves, split=spl,
-                            attack_samples=attack, **relu)
+                            attack_samples=attack, frontier_bytes=options.frontier_mb << 20, **relu)
             st = r.stats if isinstance(getattr(r, "stats", None), dict) else {}
             info["leaves"] += int(st.get("leaves", 0))
             info["domain_boxes"] += int(st.get("domain_boxes", 0))
@@ -306,6 +309,10 @@ def decide(model: Model, spec: VnnlibSpec, timeout: float | None = None, options
                 keys = ("hidden_layer", "proved", "tried", "stabilised", "candidates", "seconds", "stopped")
                 info.setdefault("refine_layers", []).extend(  # per hidden layer: how far the tries got
                     {k: row.get(k) for k in keys} for row in st["refined"])
+            if r.verdict == "unknown":  # why this run ended open, and (ReLU splitting) how much of its tree it closed
+                info.setdefault("stopped", []).append(st.get("stopped", "unknown"))
+                if "closed" in st:
+                    info.setdefault("closed", []).append(round(float(st["closed"]), 4))
             if r.verdict == "holds":
                 info["holds"] += 1
                 info["decided_by"].append(f"{dom}/{st.get('split', spl)}")

@@ -10,7 +10,7 @@ from hypothesis import given, settings, strategies as st
 import reach
 from reach import Box, LinearProperty
 from reach.domains.deeppoly import DeepPoly
-from reach.relu_bab import hidden_widths, split_given, tighten_hidden, tighten_subdomains
+from reach.relu_bab import default_max_frontier, hidden_widths, split_given, tighten_hidden, tighten_subdomains
 from reach.network import Affine, Network
 from reach.testing import check_sound, network_and_box, random_network
 from tests.profiles import examples
@@ -199,6 +199,18 @@ def test_the_frontier_cap_returns_unknown_instead_of_growing():
     assert r.verdict == "unknown" and r.stats["stopped"] == "max_leaves" and r.stats["leaves"] <= 5
     r = reach.check(net, box, prop, split="smear", max_frontier=4, batch_size=2)  # input splitting too
     assert r.verdict == "unknown" and r.stats["stopped"] == "max_frontier"
+
+
+def test_the_frontier_memory_budget_caps_both_searches():
+    net, box, prop = _needs_relu_splits(fraction=1e-4)
+    for split in ("relu", "smear"):  # one byte holds no subdomain: the cap's floor, two open ones
+        r = reach.check(net, box, prop, split=split, frontier_bytes=1, batch_size=1)
+        assert r.verdict == "unknown" and r.stats["stopped"] == "max_frontier" and r.stats["max_open"] <= 2, split
+    per = 1 << 20  # a budget in bytes is what many subdomains hold, not a count
+    assert default_max_frontier(net, 8 * per, rows=1, inherit=True) >= \
+        8 * default_max_frontier(net, per, rows=1, inherit=True) - 8
+    with pytest.raises(ValueError, match="frontier_bytes"):
+        reach.check(net, box, prop, split="relu", frontier_bytes=0)
 
 
 def test_auto_splits_the_input_for_few_inputs_and_relus_for_many():

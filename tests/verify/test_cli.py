@@ -11,7 +11,7 @@ import pytest
 import reach
 from verify.cli import main
 
-from tests.verify.conftest import BOXES, verify_cli, write_run
+from tests.verify.conftest import BOXES, tiny_onnx, tiny_property, verify_cli, write_run
 
 # the end-to-end checks run the default domain (deeppoly); set e.g. ["--domain", "zonotope"] to vary
 DOMAIN: list[str] = []
@@ -292,3 +292,14 @@ def test_a_reader_that_goes_away_ends_the_command_quietly(run_dir):
     err = p.communicate(timeout=120)[1].decode()
     assert p.returncode == 141, err
     assert "Traceback" not in err and "internal error" not in err and "Exception ignored" not in err, err
+
+
+def test_vnnlib_says_what_left_an_instance_open(tmp_path, capsys):
+    pytest.importorskip("onnx")
+    m, p = tiny_onnx(tmp_path / "tiny.onnx"), tiny_property(tmp_path / "p.vnnlib", 2.5)  # unsat, DeepPoly: y <= 3
+    code = main(["vnnlib", str(m), str(p), "--split", "relu", "--max-leaves", "1"])
+    out, err = capsys.readouterr()
+    assert code == 2 and out.strip() == "unknown"
+    assert "verify: unknown: a search stopped: it reached --max-leaves 1" in err
+    assert main(["vnnlib", str(m), str(p), "--split", "relu"]) == 0  # with room, the same search proves it
+    assert "stopped" not in capsys.readouterr().err

@@ -111,3 +111,19 @@ def test_the_refinement_s_rows_per_hidden_layer_reach_the_decision_info(monkeypa
          "stopped": None},
         {"hidden_layer": 2, "proved": 5, "tried": 20, "stabilised": 4, "candidates": 30, "seconds": 30.0,
          "stopped": "deadline"}]
+
+
+def test_the_frontier_budget_reaches_the_search_and_an_open_search_says_why(monkeypatch):
+    seen = []
+
+    def check(net, box, target, domain, **kwargs):
+        seen.append(kwargs)
+        return reach.CheckResult("unknown", None, None, None, [], {"stopped": "max_frontier", "closed": 0.123456})
+
+    monkeypatch.setattr(reach, "check", check)
+    model, spec = _instance(AUTO_INPUT_DIMS + 2)
+    d = decide(model, spec, timeout=None, options=Options(frontier_mb=3))
+    assert [kw["frontier_bytes"] for kw in seen] == [3 << 20]
+    assert d.verdict == "unknown" and d.info["stopped"] == ["max_frontier"] and d.info["closed"] == [0.1235]
+    with pytest.raises(ValueError, match="frontier_mb must be >= 1"):
+        Options(frontier_mb=0)
