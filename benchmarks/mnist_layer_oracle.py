@@ -1,7 +1,8 @@
 """Where a deep mnist_fc network's bounds are lost, and what tighter hidden-layer bounds would buy.
 
     python3 benchmarks/mnist_layer_oracle.py [--probe 20] [--probe-timeout 5] [--threads 1]
-                                             [--refine 1,2,3 [--refine-timeout 1] [--slack 0.1] [--search S]]
+                                             [--refine 1,2,3 [--refine-leaves 1000] [--refine-timeout S]
+                                              [--slack 0.1] [--search S]]
                                              [--out JSON] 256x6/prop_5_0.05 [...]
 
 For each instance's first input box, per hidden layer: the unstable neurons by DeepPoly, by
@@ -17,15 +18,16 @@ have to go; it is never a verdict. Last, a sound probe of what such bounds cost 
 `--probe` neurons of hidden layers 1 and 2 that the attacks never see change sign but the bounds
 call unstable, `reach.check(..., split="relu")` of that sign on the network cut after the
 neuron, `--probe-timeout` seconds each. With `--refine LAYERS`, what such bounds cost when every
-neuron gets them, soundly: hidden layer by hidden layer, each neuron the bounds call unstable gets
-its upper bound tried at its attacked maximum plus `--slack` times its attacked range (0 where the
-attacks never see it positive and that is above) and its lower bound likewise, each by a ReLU
-search on the network cut after it with the earlier layers' refined bounds given
-(`--refine-timeout` seconds per bound; a proved bound replaces the old one); then the later
-layers' bounds are tightened again over the refined ones, and the property's lowest row bound
-(sound: > 0 proves the box) is reported; with `--search S`, then the ReLU search of `verify`
-(`reach.check(..., "deeppoly-native", split="relu")`) for S seconds with the refined bounds as its
-`hidden_bounds`, and the seconds from the attacks' start to its verdict. Prints tables and writes JSON (default
+neuron gets them, soundly, by the library's own refinement (`verify --refine-hidden`'s:
+reach.neuron_bounds.refine_hidden_bounds with reach.relu_bab.neuron_prover), one hidden layer at
+a time: each neuron the bounds call unstable gets its bounds tried near its attacked range
+(widened by `--slack` of its width), each by a ReLU search on the network cut after it with the
+earlier layers' refined bounds given (`--refine-leaves` subdomains per bound, verify's default,
+or `--refine-timeout` seconds); then the later layers' bounds are tightened again over the
+refined ones, and the property's lowest row bound (sound: > 0 proves the box) is reported per
+layer. Unlike verify, no share of a time limit stops it. With `--search S`, then the ReLU search
+of `verify` (`reach.check(..., "deeppoly-native", split="relu")`) for S seconds with the refined
+bounds as its `hidden_bounds`, and the seconds from the attacks' start to its verdict. Prints tables and writes JSON (default
 benchmarks/results/mnist_layer_oracle.json) with the commit. Data from $VNNCOMP2022_DIR/mnist_fc
 (default ../shared/data/vnncomp2022/mnist_fc).
 """
@@ -46,14 +48,11 @@ import reach  # noqa: E402
 from bench_vnncomp import start_mnist, write_results  # noqa: E402
 from reach.domains.deeppoly import DeepPoly  # noqa: E402
 from reach.network import Network  # noqa: E402
-from reach.neuron_bounds import _threshold, attacked_ranges, cut_after  # noqa: E402
-from reach.neuron_bounds import bound_property as _bound_property  # noqa: E402
+from reach.neuron_bounds import attacked_ranges, cut_after, refine_hidden_bounds  # noqa: E402
 from reach.onnx import load_onnx  # noqa: E402
-from reach.box import Box  # noqa: E402
-from reach.relu_bab import (_bound, _choose_neurons, _optimised, _subresult, _within,  # noqa: E402
-                            hidden_widths, tighten_hidden, unstable_counts)
+from reach.relu_bab import neuron_prover, tighten_hidden  # noqa: E402
 from reach.vnnlib import read_vnnlib  # noqa: E402
-from verify.decide import Options  # noqa: E402
+from verify.decide import REFINE_LEAVES_CAP_S, Options  # noqa: E402
 
 
 def _unstable(lo, hi) -> int:
@@ -112,101 +111,28 @@ def stability_probe(net: Network, box: reach.Box, k: int, ranges, known, count: 
             "median_s": secs[len(secs) // 2] if secs else None, "neurons": results}
 
 
-def search_within(dom: DeepPoly, spec: Network, box: Box, prop: reach.LinearProperty, given, timeout: float,
-                  optimise: int = 20, batch: int = 64) -> tuple[str, int]:
-    """("holds" or "unknown", subdomains bounded): the ReLU search of reach.relu_bab (DeepPoly
-    with split clamps, the optimised bound, DeepPoly's branching scores, inherited bounds) on
-    `spec` over `box` (batch of one), every subdomain also within `given` (per layer (1, n) or
-    None: bounds that hold on the whole box), without its falsifier, hidden-layer pass, warm
-    start and combined scores (what is shared here is the earlier layers' bounds)."""
-    t0 = time.perf_counter()
-    frontier = torch.zeros(1, sum(hidden_widths(spec)), dtype=torch.int8)
-    inherited, bounded = None, 0
-    while frontier.shape[0]:
-        if time.perf_counter() - t0 > timeout:
-            return "unknown", bounded
-        phases, frontier = frontier[-batch:], frontier[:-batch]
-        own = None
-        if inherited is not None:
-            own = (inherited[0][-batch:], inherited[1][-batch:])
-            inherited = (inherited[0][:-batch], inherited[1][:-batch])
-        res, lo, hi, score = _bound(dom, spec, box, phases, _within(given, own, spec))
-        bounded += phases.shape[0]
-        proved = res.extra["infeasible"] | prop.proved_by(res.output.lower)
-        if optimise and not bool(proved.all()):
-            todo = ~proved
-            low = _optimised(dom, spec, box, phases[todo], _subresult(res, todo), prop, optimise,
-                             deadline=t0 + timeout)[0]
-            proved = proved.clone()
-            proved[todo] = prop.proved_by(torch.maximum(low, res.output.lower[todo]))
-        open_ = ~proved
-        if not bool(open_.any()):
-            continue
-        phases, lo, hi, score = phases[open_], lo[open_], hi[open_], score[open_]
-        j = _choose_neurons(lo, hi, score, phases)
-        if bool((j < 0).any()):
-            return "unknown", bounded
-        rows = torch.arange(phases.shape[0])
-        active, inactive = phases.clone(), phases.clone()
-        active[rows, j], inactive[rows, j] = 1, -1
-        frontier = torch.cat([frontier, inactive, active])
-        inherited = (torch.cat([lo, lo]), torch.cat([hi, hi])) if inherited is None else \
-            (torch.cat([inherited[0], lo, lo]), torch.cat([inherited[1], hi, hi]))
-    return "holds", bounded
-
-
-def refine_layers(net: Network, box: reach.Box, prop: reach.LinearProperty, res: dict, layers, timeout: float,
-                  slack: float, iters: int = 20, native: bool = True) -> tuple[list[dict], list]:
-    """`--refine`: per hidden layer in `layers` (in order), every neuron the current bounds call
-    unstable gets each bound tried at its attacked range widened by `slack` of its width (clipped
-    at 0 where the attacks see one sign: then the bound also makes it stable) by `search_within`
-    on the network cut after it, the earlier layers' refined bounds given; proved bounds replace
-    the old. Then the later layers are tightened again over them (tighten_hidden) and the
-    property's lowest row bound is computed, sound. Mutates nothing in `res`. Returns one dict per
-    layer and the refined bounds (DeepPoly's `given`: (1, n_k) pairs per ReLU layer). `native`:
-    DeepPoly's kernel where it builds (verify's default domain), else the torch code."""
+def refine_layers(net: Network, box: reach.Box, prop: reach.LinearProperty, res: dict, layers, per_bound: float,
+                  slack: float, leaves: int | None, iters: int = 20, native: bool = True) -> tuple[list[dict], list]:
+    """`--refine`: what `verify --refine-hidden` does to hidden layers `layers`, one layer at a
+    time so that the property's lowest row bound (sound: > 0 proves the box) can be read after
+    each: reach.neuron_bounds.refine_hidden_bounds with the prover of check_relu(refine_hidden=)
+    (reach.relu_bab.neuron_prover), from tighten_hidden's bounds, without the time share verify
+    gives it. Returns the library's row per layer, with the lowest row bound before and after,
+    and the refined bounds (DeepPoly's `given`). `native`: DeepPoly's kernel where it builds
+    (verify's default domain), else the torch code."""
     spec = net.with_spec(prop.C)
     one = reach.Box(box.lower.unsqueeze(0), box.upper.unsqueeze(0))
     dom = DeepPoly(sound=True, native=native)
-    given = [None if b is None else (b[0].clone(), b[1].clone()) for b in res["known"]]
+    prove = neuron_prover(box, dom, leaves, native=native)
+    given, out, gen, t_all = res["known"], [], torch.Generator().manual_seed(0), time.perf_counter()
     before = float(dom.run(spec, one, given=given).output.lower[0].min())  # over tighten_hidden's bounds alone
-    relu, out, t_all = res["relu"], [], time.perf_counter()
     for i in layers:
-        k = relu[i]
-        a_lo, a_hi = res["ranges"][k]
-        lo, hi = given[k][0][0], given[k][1][0]
-        row = {"hidden_layer": i, "candidates": 0, "tried": 0, "upper_proved": 0, "lower_proved": 0,
-               "subdomains": 0, "seconds_proved": 0.0, "seconds_unproved": 0.0}
-        t = time.perf_counter()
-        for j in torch.nonzero((lo < 0) & (hi > 0)).squeeze(1).tolist():
-            row["candidates"] += 1
-            cut = cut_after(net, k, slice(j, j + 1))
-            for side in ("upper", "lower"):
-                thr = _threshold(side, float(a_lo[j]), float(a_hi[j]), slack)
-                if (side == "upper" and thr >= float(hi[j])) or (side == "lower" and thr <= float(lo[j])):
-                    continue
-                p = _bound_property(side, thr)
-                s = time.perf_counter()
-                verdict, n = search_within(dom, cut.with_spec(p.C), one, p, given[:k] + [None], timeout)
-                row["tried"] += 1
-                row["subdomains"] += n
-                row["seconds_proved" if verdict == "holds" else "seconds_unproved"] += time.perf_counter() - s
-                if verdict == "holds":
-                    row[f"{side}_proved"] += 1
-                    if side == "upper":
-                        given[k][1][0, j] = thr
-                    else:
-                        given[k][0][0, j] = thr
-        row["layer_seconds"] = round(time.perf_counter() - t, 2)
-        later = tighten_hidden(dom, spec, one, dom.run(spec, one, given=given).layer_bounds, iters)
-        for m in relu:
-            if m > k:
-                given[m] = (torch.maximum(given[m][0], later[m][0]), torch.minimum(given[m][1], later[m][1]))
-        row["unstable_after"] = unstable_counts(given, spec)
+        given, rows = refine_hidden_bounds(net, spec, box, given, [i], prove, per_bound=per_bound, slack=slack,
+                                           dom=dom, iters=iters, gen=gen)
+        row = rows[0]
         row["lowest_row_bound"] = float(dom.run(spec, one, given=given).output.lower[0].min())
         row["lowest_row_bound_before"] = before
         row["total_seconds"] = round(time.perf_counter() - t_all, 2)
-        row["seconds_proved"], row["seconds_unproved"] = round(row["seconds_proved"], 2), round(row["seconds_unproved"], 2)
         out.append(row)
     return out, given
 
@@ -218,7 +144,12 @@ def main(argv=None) -> int:
     ap.add_argument("--probe-timeout", type=float, default=5.0, help="seconds per probed neuron (default 5)")
     ap.add_argument("--refine", default="", help="hidden layers to refine by a search per neuron, e.g. 1,2,3 "
                     "(default: none)")
-    ap.add_argument("--refine-timeout", type=float, default=1.0, help="seconds per refined bound (default 1)")
+    ap.add_argument("--refine-leaves", type=int, default=Options.refine_leaves,
+                    help=f"subdomains per refined bound, verify's --refine-leaves (default {Options.refine_leaves}; "
+                         "0: --refine-timeout decides)")
+    ap.add_argument("--refine-timeout", type=float, default=None,
+                    help=f"seconds per refined bound (default {REFINE_LEAVES_CAP_S:g}, verify's guard, with "
+                         "--refine-leaves; 1 without)")
     ap.add_argument("--slack", type=float, default=0.1,
                     help="a refined bound is tried this share of the attacked range outside it (default 0.1)")
     ap.add_argument("--search", type=float, default=0.0,
@@ -233,11 +164,13 @@ def main(argv=None) -> int:
         refine = [int(x) for x in args.refine.split(",")] if args.refine else []
     except ValueError:
         refine = None
+    if args.refine_timeout is None:
+        args.refine_timeout = REFINE_LEAVES_CAP_S if args.refine_leaves else 1.0
     if refine is None or any(i < 1 for i in refine) or refine != sorted(set(refine)) or args.refine_timeout <= 0 \
-            or args.slack < 0 or args.search < 0 or (args.search and not refine):
+            or args.refine_leaves < 0 or args.slack < 0 or args.search < 0 or (args.search and not refine):
         print(f"mnist_layer_oracle: --refine takes increasing hidden layers >= 1 (got {args.refine!r}), "
-              f"--refine-timeout > 0, --slack >= 0 and --search >= 0 (with --refine; got {args.search:g})",
-              file=sys.stderr)
+              f"--refine-timeout > 0, --refine-leaves >= 0, --slack >= 0 and --search >= 0 (with --refine; got "
+              f"{args.search:g})", file=sys.stderr)
         return 2
     started = start_mnist(args.instances, args.threads)
     if started is None:
@@ -274,15 +207,16 @@ def main(argv=None) -> int:
         refined, search = [], None
         if refine:
             refined, given = refine_layers(net, box, reach.LinearProperty(polys), res, refine, args.refine_timeout,
-                                           args.slack)
-            print(f"refined by a search per bound ({args.refine_timeout:g} s each, slack {args.slack:g}; lowest row "
-                  f"bound over tighten_hidden's bounds {refined[0]['lowest_row_bound_before']:.3f}):")
-            print(f"{'hidden layer':>12} {'unstable':>8} {'tried':>5} {'upper':>5} {'lower':>5} {'s proved':>8} "
-                  f"{'s not':>7} {'unstable after, per layer':>28} {'lowest row':>10} {'total s':>7}")
+                                           args.slack, args.refine_leaves or None)
+            budget = f"{args.refine_leaves} subdomains" if args.refine_leaves else f"{args.refine_timeout:g} s"
+            print(f"refined by a search per bound ({budget} each, slack {args.slack:g}; lowest row bound over "
+                  f"tighten_hidden's bounds {refined[0]['lowest_row_bound_before']:.3f}):")
+            print(f"{'hidden layer':>12} {'unstable':>8} {'tried':>5} {'proved':>6} {'stable':>6} {'s':>6} "
+                  f"{'unstable after, per layer':>28} {'lowest row':>10} {'total s':>7}")
             for r in refined:
-                print(f"{r['hidden_layer']:>12} {r['candidates']:>8} {r['tried']:>5} {r['upper_proved']:>5} "
-                      f"{r['lower_proved']:>5} {r['seconds_proved']:>8.1f} {r['seconds_unproved']:>7.1f} "
-                      f"{str(r['unstable_after']):>28} {r['lowest_row_bound']:>10.3f} {r['total_seconds']:>7.1f}")
+                print(f"{r['hidden_layer']:>12} {r['candidates']:>8} {r['tried']:>5} {r['proved']:>6} "
+                      f"{r['stabilised']:>6} {r['seconds']:>6.1f} {str(r['unstable_after']):>28} "
+                      f"{r['lowest_row_bound']:>10.3f} {r['total_seconds']:>7.1f}")
             if args.search:
                 t = time.perf_counter()
                 r = reach.check(net, box, reach.LinearProperty(polys), "deeppoly-native", split="relu",
@@ -300,7 +234,8 @@ def main(argv=None) -> int:
     out = Path(args.out or ROOT / "benchmarks" / "results" / "mnist_layer_oracle.json")
     write_results(out, "mnist_layer_oracle.py", argv, load0, args.threads,
                   {"commit": code_version, "probe": args.probe, "probe_timeout": args.probe_timeout,
-                   "refine": refine, "refine_timeout": args.refine_timeout, "slack": args.slack, "search": args.search,
+                   "refine": refine, "refine_timeout": args.refine_timeout, "refine_leaves": args.refine_leaves,
+                   "slack": args.slack, "search": args.search,
                    "torch_threads": args.threads, "rows": out_rows})
     return 0
 

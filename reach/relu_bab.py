@@ -531,14 +531,13 @@ REFINE_SHARE = 0.6  # check_relu(refine_hidden=): the per-neuron bounds' share o
 REFINE_MAX_LEAVES = 1_000_000  # subdomains per per-neuron bound search unless refine_leaves says (time decides)
 
 
-def _refined(network, spec, input_box, known, layers, dom, domain_options, stats, per_bound, slack, iters, end,
-             leaves=None):
-    """check_relu(refine_hidden=): `known` with hidden layers `layers` refined per neuron
-    (reach.neuron_bounds), each bound proved by this search without a falsifier (the attacked
-    ranges are what inputs reach: a threshold beyond them has no counterexample to look for),
-    hidden pass, warm start or combined scores; within REFINE_SHARE of the time to `end`; each
-    search stops at `per_bound` seconds or `leaves` subdomains (None: REFINE_MAX_LEAVES)."""
-    from .neuron_bounds import refine_hidden_bounds  # it imports this module
+def neuron_prover(input_box: Box, dom: DeepPoly, leaves: int | None = None, **domain_options):
+    """The `prove(cut, prop, hidden, seconds)` that check_relu(refine_hidden=) gives
+    reach.neuron_bounds.refine_hidden_bounds: this search on the cut network over `input_box`,
+    without a falsifier (the attacked ranges are what inputs reach: a threshold beyond them has no
+    counterexample to look for), hidden pass, warm start or combined scores, within `hidden`
+    (the earlier layers' bounds), stopping at `seconds` or `leaves` subdomains (None:
+    REFINE_MAX_LEAVES); `dom`'s dtype, `domain_options` as check_relu's (e.g. native=True)."""
 
     def prove(cut, prop, hidden, seconds):
         return check_relu(cut, input_box, prop, None, max_leaves=leaves or REFINE_MAX_LEAVES, max_frontier=None,
@@ -546,9 +545,20 @@ def _refined(network, spec, input_box, known, layers, dom, domain_options, stats
                           warm_start=False, scores="deeppoly", hidden_bounds=hidden, dtype=dom.dtype,
                           **domain_options)[0] == "holds"
 
+    return prove
+
+
+def _refined(network, spec, input_box, known, layers, dom, domain_options, stats, per_bound, slack, iters, end,
+             leaves=None):
+    """check_relu(refine_hidden=): `known` with hidden layers `layers` refined per neuron
+    (reach.neuron_bounds), each bound proved by `neuron_prover`; within REFINE_SHARE of the time
+    to `end`; each search stops at `per_bound` seconds or `leaves` subdomains."""
+    from .neuron_bounds import refine_hidden_bounds  # it imports this module
+
     t = time.perf_counter()
     deadline = None if end is None else t + REFINE_SHARE * max(0.0, end - t)
-    refined, rows = refine_hidden_bounds(network, spec, input_box, known, layers, prove, per_bound=per_bound,
+    refined, rows = refine_hidden_bounds(network, spec, input_box, known, layers,
+                                         neuron_prover(input_box, dom, leaves, **domain_options), per_bound=per_bound,
                                          slack=slack, deadline=deadline, dom=dom, iters=iters)
     stats["refine_s"] = round(time.perf_counter() - t, 3)
     stats["refined"] = rows

@@ -76,7 +76,7 @@ def test_an_unknown_instance_is_named_and_exits_2(capsys, monkeypatch, tmp_path)
 def _refined(seed, slack):
     net, box, prop = _case(seed)
     res = bench.layers_and_oracle(net, box, prop, iters=5, **ATTACK)
-    rows, given = bench.refine_layers(net, box, prop, res, [1, 2], timeout=2.0, slack=slack, iters=5)
+    rows, given = bench.refine_layers(net, box, prop, res, [1, 2], per_bound=2.0, slack=slack, leaves=200, iters=5)
     misses = 0  # exact values outside the refined bounds
     for k in res["relu"][1:]:
         ex = _exact_pre(net, box, k)
@@ -98,18 +98,19 @@ def test_refined_bounds_enclose_the_exact_ranges_and_some_are_tighter():
             tightened += int(((lo > was_lo) | (hi < was_hi)).sum())
         exact_rows = exact_bounds(net.with_spec(prop.C), box, bigm="deeppoly")
         assert rows[-1]["lowest_row_bound"] <= float(exact_rows.lower.min()) + 1e-7  # a sound bound of the property
-        assert sum(r["upper_proved"] + r["lower_proved"] for r in rows) <= sum(r["tried"] for r in rows)
+        assert sum(r["proved"] for r in rows) <= sum(r["tried"] for r in rows)
     assert tightened >= 1, tightened  # the refinement does something
 
 
 def test_a_planted_search_that_proves_every_bound_is_caught(monkeypatch):
-    monkeypatch.setattr(bench, "search_within", lambda *a, **k: ("holds", 0))
+    monkeypatch.setattr(bench, "neuron_prover", lambda *a, **k: (lambda cut, prop, hidden, seconds: True))
     assert sum(_refined(seed, 0.0)[-1] for seed in range(3)) >= 1  # the enclosure check above would fail
 
 
 def test_bad_refine_arguments_exit_2_with_the_value_named(capsys):
     for bad in (["--refine", "0"], ["--refine", "2,1"], ["--refine", "x"], ["--refine", "1", "--slack", "-1"],
-                ["--refine", "1", "--refine-timeout", "0"], ["--search", "10"], ["--refine", "1", "--search", "-1"]):
+                ["--refine", "1", "--refine-timeout", "0"], ["--refine", "1", "--refine-leaves", "-1"],
+                ["--search", "10"], ["--refine", "1", "--search", "-1"]):
         assert bench.main([*bad, "256x6/prop_5_0.05"]) == 2
         err = capsys.readouterr().err
         assert "--refine" in err, bad
