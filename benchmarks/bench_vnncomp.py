@@ -242,6 +242,8 @@ def main(argv=None) -> int:
                     help=f"verify's --refine-leaves (default {Options.refine_leaves}, verify's; 0: 1 s per bound)")
     ap.add_argument("--frontier-mb", type=int, default=Options.frontier_mb, metavar="MB",
                     help=f"verify's --frontier-mb (default {Options.frontier_mb}, verify's)")
+    ap.add_argument("--workers", type=int, default=Options.workers, metavar="N",
+                    help=f"verify's --workers (default {Options.workers}, verify's)")
     ap.add_argument("--attack", type=int, default=1000, help="random inputs per input box against each unsat")
     ap.add_argument("--threads", type=int, default=1, help="torch threads, as verify's --threads (default 1)")
     ap.add_argument("--out", help="JSON (default benchmarks/results/vnncomp_BENCHMARK.json)")
@@ -271,7 +273,7 @@ def main(argv=None) -> int:
     try:
         options = Options(domain=args.domain, split=args.split, refine_hidden=args.refine_hidden,
                           refine_after=args.refine_after, refine_leaves=args.refine_leaves,
-                          frontier_mb=args.frontier_mb)
+                          frontier_mb=args.frontier_mb, workers=args.workers)
     except ValueError as e:
         print(f"bench_vnncomp: {e}", file=sys.stderr)
         return 2

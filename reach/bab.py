@@ -374,7 +374,8 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
     input reaches make the verdict unsound. `refine_hidden=m` (ReLU splitting only; 0, off, by
     default; with `refine_per_bound`, `refine_slack`, `refine_after`, `refine_leaves`:
     relu_bab.check_relu): once the search is still open after its hidden-layer pass, hidden ReLU
-    layers 1..m get bounds by a search per neuron (reach.neuron_bounds), proved, not trusted."""
+    layers 1..m get bounds by a search per neuron (reach.neuron_bounds), proved, not trusted;
+    `refine_workers=n` tries a layer's neurons in n processes at once."""
     t0 = time.perf_counter()
     if not isinstance(network, Network):
         raise TypeError(f"check: network must be a reach.Network, got {type(network).__name__}")
@@ -414,7 +415,7 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
         whole = Box(input_box.lower.unsqueeze(0), input_box.upper.unsqueeze(0), _check=False)
         return CheckResult(verdict, cex, cex_out, whole, [verdict], stats)
     relu_only = [name for name in ("hidden_bounds", "refine_hidden", "refine_per_bound", "refine_slack", "refine_after",
-                                   "refine_leaves")
+                                   "refine_leaves", "refine_workers")
                  if domain_options.pop(name, None) is not None]
     if relu_only:
         raise ValueError(f"check: {', '.join(relu_only)} applies to ReLU splitting only (split='relu', or 'auto' where "

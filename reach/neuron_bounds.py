@@ -26,7 +26,12 @@ at 0.2-0.5 s each.
 
 from __future__ import annotations
 
+import multiprocessing
+import pickle
+import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from typing import Callable
 
 import torch
@@ -37,7 +42,7 @@ from .network import Affine, Network
 from .property import LinearProperty
 from .relu_bab import tighten_hidden
 
-__all__ = ["attacked_ranges", "bound_property", "cut_after", "refine_hidden_bounds"]
+__all__ = ["attacked_ranges", "bound_property", "cut_after", "refine_hidden_bounds", "worker_pool"]
 
 # prove(network cut after one neuron, unsafe property, hidden_bounds of the cut, seconds) -> proved
 Prover = Callable[[Network, LinearProperty, list, float], bool]
@@ -102,10 +107,76 @@ def _threshold(side: str, a_lo: float, a_hi: float, slack: float) -> float:
     return max(thr, 0.0) if a_lo >= 0 else thr
 
 
+def _stabilises(side: str, thr: float) -> bool:
+    return (side == "upper" and thr <= 0) or (side == "lower" and thr >= 0)
+
+
+def _neuron_tries(prove: Prover, cut: Network, sides, earlier, per_bound: float, wall_deadline: float | None):
+    """One neuron's tries, `sides` ((side, threshold) pairs) in order, each within `per_bound`
+    seconds and before `wall_deadline` (time.time() seconds, which every process reads alike):
+    ([(side, threshold, proved)], "deadline" or None). A proof that makes the neuron stable ends
+    them. Module level, so that a worker process can run it (`workers`)."""
+    out = []
+    for side, thr in sides:
+        left = per_bound if wall_deadline is None else min(per_bound, wall_deadline - time.time())
+        if left <= 0:
+            return out, "deadline"
+        proved = bool(prove(cut, bound_property(side, thr), earlier, left))
+        out.append((side, thr, proved))
+        if proved and _stabilises(side, thr):
+            break  # stable now: its ReLU is 0 or the identity, its other bound is never used
+    return out, None
+
+
+def _start_worker(threads: int) -> None:
+    torch.set_num_threads(threads)
+
+
+_POOL: dict = {"workers": 0, "pool": None}
+
+
+def worker_pool(workers: int) -> ProcessPoolExecutor:
+    """The processes `refine_hidden_bounds(workers=)` sends its neurons to: `workers` of them,
+    started once ("spawn": nothing of this process's state is forked) and kept for the next
+    call, one torch thread each. Calling it early starts them while other work goes on."""
+    if _POOL["pool"] is None or _POOL["workers"] != workers:
+        if _POOL["pool"] is not None:
+            _POOL["pool"].shutdown(wait=False, cancel_futures=True)
+        _POOL["pool"] = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                            initializer=_start_worker, initargs=(1,))
+        _POOL["workers"] = workers
+        for _ in range(workers):  # each worker imports torch and this package now, not at the first neuron
+            _POOL["pool"].submit(time.sleep, 0)
+    return _POOL["pool"]
+
+
+def _tries_everywhere(prove: Prover, tasks, earlier, per_bound: float, wall_deadline, workers: int):
+    """`_neuron_tries` for each (cut, sides) of `tasks`, in this process or spread over `workers`
+    processes; the results in the order of `tasks`."""
+    if workers <= 1:
+        results = []
+        for cut, sides in tasks:
+            results.append(_neuron_tries(prove, cut, sides, earlier, per_bound, wall_deadline))
+            if results[-1][1]:
+                break  # past the deadline: the later neurons would stop at once too
+        return results
+    pool = worker_pool(workers)
+    futures = [pool.submit(_neuron_tries, prove, cut, sides, earlier, per_bound, wall_deadline)
+               for cut, sides in tasks]
+    try:
+        return [f.result() for f in futures]
+    except BaseException:  # verify's hard alarm, a broken worker: nothing queued is left to run
+        for f in futures:
+            f.cancel()
+        if isinstance(sys.exc_info()[1], BrokenProcessPool):
+            _POOL["pool"] = None
+        raise
+
+
 def refine_hidden_bounds(net: Network, spec: Network, input_box: Box, known: list, layers, prove: Prover, *,
                          per_bound: float = 1.0, slack: float = 0.1, deadline: float | None = None,
                          dom: DeepPoly | None = None, iters: int = 20, gen: torch.Generator | None = None,
-                         attack: dict | None = None) -> tuple[list, list[dict]]:
+                         attack: dict | None = None, workers: int = 1) -> tuple[list, list[dict]]:
     """Per hidden ReLU layer i in `layers` (indices into the ReLU layers, each >= 1, in order):
     every neuron the current bounds call unstable gets each bound tried (module docstring) by
     `prove` within `per_bound` seconds, earlier layers' refined bounds given; then the later
@@ -113,14 +184,26 @@ def refine_hidden_bounds(net: Network, spec: Network, input_box: Box, known: lis
     property's rows (`Network.with_spec`), whose layers' bounds `known` holds (DeepPoly's
     `given`: per layer (1, n_k) or None, bounds that hold on the whole one-dimensional
     `input_box`, as `tighten_hidden` returns). Stops trying at `deadline` (perf_counter seconds):
-    the bounds stay sound, only fewer are refined. Returns the refined `known` (new tensors;
-    never looser) and one dict per layer: candidates, tried, proved, seconds, unstable before and
-    after."""
+    the bounds stay sound, only fewer are refined. `workers` > 1: a layer's neurons are tried
+    in that many processes at once (worker_pool; `prove` must pickle, as
+    reach.relu_bab.NeuronProver does); with a budget in subdomains the bounds are the same as
+    with one. Returns the refined `known` (new tensors; never looser) and one dict per layer:
+    candidates, tried, proved, seconds, unstable before and after."""
+    if workers < 1:
+        raise ValueError(f"refine_hidden_bounds: workers must be >= 1, got {workers}")
+    if workers > 1:
+        try:
+            pickle.dumps(prove)
+        except Exception as e:
+            raise ValueError(f"refine_hidden_bounds: workers={workers} sends the prover to other processes, and "
+                             f"{prove!r} does not pickle ({e}); use a module-level class such as "
+                             f"reach.relu_bab.NeuronProver") from None
     relu = [k for k, layer in enumerate(spec.layers) if layer.relu]
     dom = DeepPoly(sound=True) if dom is None else dom
     gen = torch.Generator().manual_seed(0) if gen is None else gen
     one = Box(input_box.lower.reshape(1, -1), input_box.upper.reshape(1, -1), _check=False)
     given = [None if b is None else (b[0].clone(), b[1].clone()) for b in known]
+    wall_deadline = None if deadline is None else time.time() + (deadline - time.perf_counter())
     out = []
     for i in layers:
         k = relu[i]
@@ -131,30 +214,32 @@ def refine_hidden_bounds(net: Network, spec: Network, input_box: Box, known: lis
         a_lo, a_hi = attacked_ranges(net, input_box, k, gen=gen, **(attack or {}))
         row["attack_s"] = round(time.perf_counter() - t, 3)
         earlier = [given[m] for m in relu if m < k]
+        neurons, tasks = [], []
         for j in torch.nonzero((lo < 0) & (hi > 0)).squeeze(1).tolist():
             row["candidates"] += 1
-            cut = cut_after(net, k, slice(j, j + 1))
+            sides = []
             # the side the attacks see the neuron on first: a proof there may make it stable
             for side in ("lower", "upper") if float(a_lo[j]) >= 0 else ("upper", "lower"):
                 thr = _threshold(side, float(a_lo[j]), float(a_hi[j]), slack)
                 if (side == "upper" and thr >= float(hi[j])) or (side == "lower" and thr <= float(lo[j])):
                     continue  # no tighter than what is known
-                left = per_bound if deadline is None else min(per_bound, deadline - time.perf_counter())
-                if left <= 0:
-                    row["stopped"] = "deadline"
-                    break
+                sides.append((side, thr))
+            if sides:
+                neurons.append(j)
+                tasks.append((cut_after(net, k, slice(j, j + 1)), sides))
+        for j, (tries, stopped) in zip(neurons, _tries_everywhere(prove, tasks, earlier, per_bound, wall_deadline,
+                                                                  workers)):
+            for side, thr, proved in tries:
                 row["tried"] += 1
-                if prove(cut, bound_property(side, thr), earlier, left):
+                if proved:
                     row["proved"] += 1
                     if side == "upper":
                         hi[j] = thr
                     else:
                         lo[j] = thr
-                    if (side == "upper" and thr <= 0) or (side == "lower" and thr >= 0):
-                        row["stabilised"] += 1
-                        break  # stable now: its ReLU is 0 or the identity, its other bound is never used
-            if row["stopped"]:
-                break
+                    row["stabilised"] += _stabilises(side, thr)
+            if stopped:
+                row["stopped"] = stopped
         # the later layers over the refined bounds (sound for any of them: tighten_hidden intersects);
         # with nothing proved the bounds are the ones `known` was tightened from: nothing to redo
         if row["proved"]:

@@ -531,35 +531,46 @@ REFINE_SHARE = 0.6  # check_relu(refine_hidden=): the per-neuron bounds' share o
 REFINE_MAX_LEAVES = 1_000_000  # subdomains per per-neuron bound search unless refine_leaves says (time decides)
 
 
-def neuron_prover(input_box: Box, dom: DeepPoly, leaves: int | None = None, **domain_options):
+class NeuronProver:
     """The `prove(cut, prop, hidden, seconds)` that check_relu(refine_hidden=) gives
     reach.neuron_bounds.refine_hidden_bounds: this search on the cut network over `input_box`,
     without a falsifier (the attacked ranges are what inputs reach: a threshold beyond them has no
     counterexample to look for), hidden pass, warm start or combined scores, within `hidden`
     (the earlier layers' bounds), stopping at `seconds` or `leaves` subdomains (None:
-    REFINE_MAX_LEAVES); `dom`'s dtype, `domain_options` as check_relu's (e.g. native=True)."""
+    REFINE_MAX_LEAVES); bounds in `dtype`, `domain_options` as check_relu's (e.g. native=True).
+    A class, not a closure, so that it pickles for refine_hidden_bounds' worker processes."""
 
-    def prove(cut, prop, hidden, seconds):
-        return check_relu(cut, input_box, prop, None, max_leaves=leaves or REFINE_MAX_LEAVES, max_frontier=None,
-                          timeout=seconds, batch_size=64, t0=time.perf_counter(), optimise=20, optimise_hidden=0,
-                          warm_start=False, scores="deeppoly", hidden_bounds=hidden, dtype=dom.dtype,
-                          **domain_options)[0] == "holds"
+    def __init__(self, input_box: Box, dtype=torch.float64, leaves: int | None = None, **domain_options):
+        self.input_box, self.dtype, self.leaves, self.domain_options = input_box, dtype, leaves, domain_options
 
-    return prove
+    def __call__(self, cut: Network, prop: LinearProperty, hidden, seconds: float) -> bool:
+        return check_relu(cut, self.input_box, prop, None, max_leaves=self.leaves or REFINE_MAX_LEAVES,
+                          max_frontier=None, timeout=seconds, batch_size=64, t0=time.perf_counter(), optimise=20,
+                          optimise_hidden=0, warm_start=False, scores="deeppoly", hidden_bounds=hidden,
+                          dtype=self.dtype, **self.domain_options)[0] == "holds"
+
+    def __repr__(self):
+        return f"NeuronProver(leaves={self.leaves}, dtype={self.dtype}, {self.domain_options})"
+
+
+def neuron_prover(input_box: Box, dom: DeepPoly, leaves: int | None = None, **domain_options) -> NeuronProver:
+    """NeuronProver with `dom`'s dtype."""
+    return NeuronProver(input_box, dom.dtype, leaves, **domain_options)
 
 
 def _refined(network, spec, input_box, known, layers, dom, domain_options, stats, per_bound, slack, iters, end,
-             leaves=None):
+             leaves=None, workers=1):
     """check_relu(refine_hidden=): `known` with hidden layers `layers` refined per neuron
     (reach.neuron_bounds), each bound proved by `neuron_prover`; within REFINE_SHARE of the time
-    to `end`; each search stops at `per_bound` seconds or `leaves` subdomains."""
+    to `end`; each search stops at `per_bound` seconds or `leaves` subdomains; in `workers`
+    processes."""
     from .neuron_bounds import refine_hidden_bounds  # it imports this module
 
     t = time.perf_counter()
     deadline = None if end is None else t + REFINE_SHARE * max(0.0, end - t)
     refined, rows = refine_hidden_bounds(network, spec, input_box, known, layers,
                                          neuron_prover(input_box, dom, leaves, **domain_options), per_bound=per_bound,
-                                         slack=slack, deadline=deadline, dom=dom, iters=iters)
+                                         slack=slack, deadline=deadline, dom=dom, iters=iters, workers=workers)
     stats["refine_s"] = round(time.perf_counter() - t, 3)
     stats["refined"] = rows
     stats["unstable_refined"] = unstable_counts(refined, spec)
@@ -572,7 +583,8 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
                hidden_after: int = HIDDEN_AFTER, warm_start: bool = True,
                inherit_bounds: bool = True, scores: str = "combined", beta_hidden: int = 0, beta_every: int = 5,
                hidden_bounds=None, refine_hidden: int = 0, refine_per_bound: float = 1.0, refine_slack: float = 0.1,
-               refine_after: float = 0.0, refine_leaves: int | None = None, **domain_options):
+               refine_after: float = 0.0, refine_leaves: int | None = None, refine_workers: int = 1,
+               **domain_options):
     """The ReLU-splitting search; `check` has validated the arguments. Returns (verdict,
     counterexample, output, stats). `optimise`: Adam steps of the output bound's slopes and
     multipliers per unproved subdomain; `optimise_hidden`: of the hidden layers' bounds
@@ -598,23 +610,28 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
     (reach.neuron_bounds: each bound tried at the neuron's attacked range widened by
     `refine_slack` of its width, by this search on the network cut after the neuron for
     `refine_per_bound` seconds, or `refine_leaves` subdomains if given: a budget the load of the
-    machine does not move), within REFINE_SHARE of the time left; every subdomain is bounded
-    within them from then on. Sound: a bound is used only once this search proves it.
+    machine does not move), within REFINE_SHARE of the time left, in `refine_workers` processes
+    (neuron_bounds.worker_pool, started with the search); every subdomain is bounded within them
+    from then on. Sound: a bound is used only once this search proves it.
     `falsifier` None: no counterexample search (what the per-neuron searches run)."""
     if scores not in SCORES:
         raise ValueError(f"check: unknown branching scores {scores!r}; choose one of {', '.join(SCORES)}")
     if beta_hidden < 0 or beta_every < 1:
         raise ValueError(f"check: beta_hidden must be >= 0 and beta_every >= 1, got {beta_hidden} and {beta_every}")
     if refine_hidden < 0 or refine_per_bound <= 0 or refine_slack < 0 or refine_after < 0 or \
-            (refine_leaves is not None and refine_leaves < 1):
-        raise ValueError(f"check: refine_hidden, refine_slack and refine_after must be >= 0, refine_per_bound > 0 and "
-                         f"refine_leaves None or >= 1, got {refine_hidden}, {refine_slack}, {refine_after}, "
-                         f"{refine_per_bound} and {refine_leaves}")
+            (refine_leaves is not None and refine_leaves < 1) or refine_workers < 1:
+        raise ValueError(f"check: refine_hidden, refine_slack and refine_after must be >= 0, refine_per_bound > 0, "
+                         f"refine_leaves None or >= 1 and refine_workers >= 1, got {refine_hidden}, {refine_slack}, "
+                         f"{refine_after}, {refine_per_bound}, {refine_leaves} and {refine_workers}")
     spec = network.with_spec(prop.C)
     supplied = supplied_bounds(hidden_bounds, spec)
     dom = DeepPoly(sound=True, dtype=domain_options.pop("dtype", torch.float64), **domain_options)
     relu_layers = [k for k, layer in enumerate(spec.layers) if layer.relu]
     refine_todo = list(range(1, min(refine_hidden, len(relu_layers) - 1) + 1))  # hidden layers 1..m that exist
+    if refine_todo and refine_workers > 1:
+        from .neuron_bounds import worker_pool  # it imports this module
+
+        worker_pool(refine_workers)  # the processes start (import torch, this package) while the search runs
     H = sum(hidden_widths(network))
     warm_start = warm_start and optimise > 0
     R = prop.C.shape[0]
@@ -724,7 +741,7 @@ def check_relu(network: Network, input_box: Box, prop: LinearProperty, falsifier
         if refine_todo and hidden_done and time.perf_counter() - t0 >= refine_after:
             known = _refined(network, spec, input_box, known, refine_todo, dom, domain_options, stats,
                              refine_per_bound, refine_slack, optimise_hidden,
-                             None if timeout is None else t0 + timeout, refine_leaves)
+                             None if timeout is None else t0 + timeout, refine_leaves, refine_workers)
             refine_todo = []
         j = _choose_neurons(lo, hi, score, phases)
         if bool((j < 0).any()):

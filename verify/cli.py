@@ -504,7 +504,7 @@ def _decide_options(args):
     try:
         return Options(domain=args.domain, split=args.split, max_leaves=args.max_leaves, attack_share=args.attack_share,
                        refine_hidden=args.refine_hidden, refine_leaves=args.refine_leaves,
-                       frontier_mb=args.frontier_mb)
+                       frontier_mb=args.frontier_mb, workers=args.workers)
     except ValueError as e:
         raise InputError(str(e)) from None
 
@@ -661,6 +661,9 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--frontier-mb", type=_positive_int, default=256, metavar="MB",
                        help="memory for one search's open leaves or subdomains; reaching it ends the search "
                             "with unknown (default 256)")
+        q.add_argument("--workers", type=_positive_int, default=1, metavar="N",
+                       help="with --refine-hidden: processes that prove the per-neuron bounds at once (default 1; "
+                            "2 gives one instance both cores of a 2-core machine, as VNN-COMP runs it)")
         q.add_argument("--threads", type=_positive_int, default=1,
                        help="torch threads for the search (default 1: faster on these small networks, see "
                             "docs/verify.md, Threads)")

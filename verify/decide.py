@@ -77,6 +77,7 @@ class Options:
     # of wall time instead; 256x4 at 7497f25: 26 of 30 against 25, "A budget per bound in subdomains")
     refine_leaves: int = 1000
     frontier_mb: int = 256  # memory for the open leaves or subdomains of one search (reach.check's frontier_bytes)
+    workers: int = 1  # processes for refine_hidden's per-neuron bounds (2: both cores of a 2-core machine)
 
     def __post_init__(self):
         if self.domain not in reach.DOMAINS:
@@ -89,8 +90,9 @@ class Options:
         if not 0.0 <= self.attack_share <= 1.0 or self.max_leaves < 1:
             raise ValueError(f"attack_share must be in [0, 1] and max_leaves >= 1, got {self.attack_share} and "
                              f"{self.max_leaves}")
-        if self.frontier_mb < 1:
-            raise ValueError(f"frontier_mb must be >= 1 (megabytes), got {self.frontier_mb}")
+        if self.frontier_mb < 1 or self.workers < 1:
+            raise ValueError(f"frontier_mb (megabytes) and workers must be >= 1, got {self.frontier_mb} and "
+                             f"{self.workers}")
         if self.refine_hidden < 0 or self.refine_after < 0 or self.refine_leaves < 0:
             raise ValueError(f"refine_hidden, refine_after and refine_leaves must be >= 0, got "
                              f"{self.refine_hidden}, {self.refine_after} and {self.refine_leaves}")
@@ -294,7 +296,8 @@ def decide(model: Model, spec: VnnlibSpec, timeout: float | None = None, options
                 break  # without a timeout the first run goes to max_leaves; no second run
             relu = {}
             if options.refine_hidden and effective_split(net, box, dom, spl) == "relu":
-                relu = {"refine_hidden": options.refine_hidden, "refine_after": options.refine_after}
+                relu = {"refine_hidden": options.refine_hidden, "refine_after": options.refine_after,
+                        "refine_workers": options.workers}
                 if options.refine_leaves:  # a budget in subdomains; the time cap then only guards
                     relu.update(refine_leaves=options.refine_leaves, refine_per_bound=REFINE_LEAVES_CAP_S)
             r = reach.check(net, box, target, dom, timeout=budget, max_leaves=options.max_leaves, split=spl,

@@ -13,7 +13,7 @@ import reach
 from reach import Box, LinearProperty
 from reach.domains.deeppoly import DeepPoly
 from reach.neuron_bounds import attacked_ranges, bound_property, cut_after, refine_hidden_bounds
-from reach.relu_bab import tighten_hidden
+from reach.relu_bab import NeuronProver, tighten_hidden
 from reach.testing import check_sound, network_and_box, random_network
 from tests.profiles import examples
 
@@ -226,11 +226,34 @@ def test_bad_refine_options_are_refused():
     prop = _at_most(net, 1e9)
     for bad, words in [({"refine_hidden": -1}, "refine_hidden"), ({"refine_hidden": 1, "refine_per_bound": 0}, "refine"),
                        ({"refine_hidden": 1, "refine_slack": -0.1}, "refine"),
-                       ({"refine_hidden": 1, "refine_leaves": 0}, "refine_leaves")]:
+                       ({"refine_hidden": 1, "refine_leaves": 0}, "refine_leaves"),
+                       ({"refine_hidden": 1, "refine_workers": 0}, "refine_workers")]:
         with pytest.raises(ValueError, match=words):
             reach.check(net, box, prop, split="relu", **bad)
     with pytest.raises(ValueError, match="ReLU splitting only"):
         reach.check(net, box, prop, split="smear", refine_hidden=1)
+    with pytest.raises(ValueError, match="refine_workers applies to ReLU splitting only"):
+        reach.check(net, box, prop, split="smear", refine_workers=2)
+
+
+def test_worker_processes_give_the_bounds_of_one_process():
+    """A layer's neurons tried in two processes at once: with a budget in subdomains, the same
+    tries, proofs and bounds as in this process (each neuron's search is the same search)."""
+    net, box = _case(0)
+    spec, dom, known = _start(net, box)
+    prove = NeuronProver(box, leaves=200)
+    one, rows1 = refine_hidden_bounds(net, spec, box, known, [1, 2], prove, per_bound=30.0, dom=dom, iters=5,
+                                      attack=ATTACK)
+    two, rows2 = refine_hidden_bounds(net, spec, box, known, [1, 2], prove, per_bound=30.0, dom=dom, iters=5,
+                                      attack=ATTACK, workers=2)
+    keys = ("candidates", "tried", "proved", "stabilised", "stopped", "unstable_after")
+    assert [{k: r[k] for k in keys} for r in rows1] == [{k: r[k] for k in keys} for r in rows2]
+    assert sum(r["proved"] for r in rows2) >= 1  # something was sent and proved
+    for a, b in zip(one, two):
+        assert (a is None) == (b is None) and (a is None or (torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])))
+    assert _misses(net, box, two) == 0
+    with pytest.raises(ValueError, match="does not pickle"):  # a closure cannot reach another process
+        refine_hidden_bounds(net, spec, box, known, [1], lambda *a: True, dom=dom, iters=5, attack=ATTACK, workers=2)
 
 
 def test_a_budget_in_subdomains_gives_the_same_bounds_however_slow_the_machine(monkeypatch):

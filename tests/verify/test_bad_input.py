@@ -72,6 +72,7 @@ def test_a_boolean_is_not_read_as_a_number_in_a_box(run_dir, capsys, box):
     (["batch", "I.csv", "--refine-hidden", "x"], "--refine-hidden: expected a whole number, got 'x'"),
     (["vnnlib", "M", "P", "--refine-leaves", "-1"], "--refine-leaves: expected a whole number >= 0, got '-1'"),
     (["vnnlib", "M", "P", "--frontier-mb", "0"], "--frontier-mb: expected a whole number >= 1, got '0'"),
+    (["vnnlib", "M", "P", "--workers", "0"], "--workers: expected a whole number >= 1, got '0'"),
     (["batch", "I.csv", "--frontier-mb", "1.5"], "--frontier-mb: expected a whole number"),
     (["batch", "I.csv", "--timeout-scale", "0"], "--timeout-scale: expected a finite factor > 0, got '0'"),
     (["batch", "I.csv", "--timeout-scale", "inf"], "--timeout-scale: expected a finite factor > 0, got 'inf'"),

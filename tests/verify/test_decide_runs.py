@@ -75,16 +75,17 @@ def test_refine_hidden_reaches_the_relu_search_only(monkeypatch):
     seen = []
 
     def check(net, box, target, domain, *, timeout=None, split=None, **kwargs):
-        seen.append((split, kwargs.get("refine_hidden"), kwargs.get("refine_after"), kwargs.get("refine_leaves")))
+        seen.append((split, kwargs.get("refine_hidden"), kwargs.get("refine_after"), kwargs.get("refine_leaves"),
+                     kwargs.get("refine_workers")))
         return reach.CheckResult("unknown", None, None, None, [], {})
     monkeypatch.setattr(reach, "check", check)
-    options = Options(refine_hidden=1, refine_after=5.0)
+    options = Options(refine_hidden=1, refine_after=5.0, workers=2)
     decide(*_instance(AUTO_INPUT_DIMS + 2), timeout=10.0, options=options)
     decide(*_instance(AUTO_INPUT_DIMS), timeout=10.0, options=options)
-    assert seen == [("auto", 1, 5.0, 1000), ("auto", None, None, None), ("longest", None, None, None)]
+    assert seen == [("auto", 1, 5.0, 1000, 2), ("auto", None, None, None, None), ("longest", None, None, None, None)]
     seen.clear()
     decide(*_instance(AUTO_INPUT_DIMS + 2), timeout=10.0, options=Options(refine_leaves=0))
-    assert seen == [("auto", 1, 0.0, None)]  # 0: reach's time budget per bound
+    assert seen == [("auto", 1, 0.0, None, 1)]  # 0: reach's time budget per bound
     with pytest.raises(ValueError, match="refine_hidden"):
         Options(refine_hidden=-1)
     with pytest.raises(ValueError, match="refine_leaves"):
@@ -125,5 +126,5 @@ def test_the_frontier_budget_reaches_the_search_and_an_open_search_says_why(monk
     d = decide(model, spec, timeout=None, options=Options(frontier_mb=3))
     assert [kw["frontier_bytes"] for kw in seen] == [3 << 20]
     assert d.verdict == "unknown" and d.info["stopped"] == ["max_frontier"] and d.info["closed"] == [0.1235]
-    with pytest.raises(ValueError, match="frontier_mb must be >= 1"):
+    with pytest.raises(ValueError, match=r"frontier_mb \(megabytes\) and workers must be >= 1"):
         Options(frontier_mb=0)
