@@ -27,9 +27,9 @@ or `--refine-timeout` seconds); then the later layers' bounds are tightened agai
 refined ones, and the property's lowest row bound (sound: > 0 proves the box) is reported per
 layer. Unlike verify, no share of a time limit stops it. With `--search S`, then the ReLU search
 of `verify` (`reach.check(..., "deeppoly-native", split="relu")`) for S seconds with the refined
-bounds as its `hidden_bounds`, and the seconds from the attacks' start to its verdict. Prints tables and writes JSON (default
-benchmarks/results/mnist_layer_oracle.json) with the commit. Data from $VNNCOMP2022_DIR/mnist_fc
-(default ../shared/data/vnncomp2022/mnist_fc).
+bounds as its `hidden_bounds`, and the seconds from the attacks' start to its verdict. Prints
+tables and writes JSON (default benchmarks/results/mnist_layer_oracle.json) with the commit.
+Data from $VNNCOMP2022_DIR/mnist_fc (default ../shared/data/vnncomp2022/mnist_fc).
 """
 
 from __future__ import annotations

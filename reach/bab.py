@@ -351,7 +351,8 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
     float64 *and* in float32; otherwise "unknown" once `max_leaves` leaves or `timeout` seconds
     are spent, or the open frontier would pass `max_frontier` leaves (default: what fits in
     `frontier_bytes`, 256 MB unless given; what each open leaf or subdomain holds is counted,
-    e.g. 88 kB per ReLU subdomain of a 9-row property on 784-256x6-10). Deterministic for a given `seed` (the timeout aside).
+    e.g. 88 kB per ReLU subdomain of a 9-row property on 784-256x6-10). Deterministic for a
+    given `seed` (the timeout aside).
 
     `split`: an input-splitting heuristic (SPLITS; "input" is "smear"), "relu" (branch on ReLU
     phases, deeppoly only: reach.relu_bab; `leaves` is then the input box alone, with the
@@ -390,8 +391,8 @@ def check(network: Network, input_box: Box, target: Box | LinearProperty, domain
         raise TypeError(f"check: target must be a reach.Box or a LinearProperty, got {type(target).__name__}")
     if split not in CHECK_SPLITS:
         raise ValueError(f"check: unknown split heuristic {split!r}; choose one of {', '.join(CHECK_SPLITS)}")
-    if max_leaves < 1 or (batch_size is not None and batch_size < 1) or (max_frontier is not None and max_frontier < 2) \
-            or frontier_bytes < 1:
+    if max_leaves < 1 or (batch_size is not None and batch_size < 1) or frontier_bytes < 1 or \
+            (max_frontier is not None and max_frontier < 2):
         raise ValueError(f"check: max_leaves, batch_size and frontier_bytes must be >= 1 and max_frontier >= 2, got "
                          f"{max_leaves}, {batch_size}, {frontier_bytes} and {max_frontier}")
     dtype = domain_options.pop("dtype", torch.float64)
