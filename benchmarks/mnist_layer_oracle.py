@@ -19,7 +19,7 @@ have to go; it is never a verdict. Last, a sound probe of what such bounds cost 
 call unstable, `reach.check(..., split="relu")` of that sign on the network cut after the
 neuron, `--probe-timeout` seconds each. With `--refine LAYERS`, what such bounds cost when every
 neuron gets them, soundly, by the library's own refinement (`verify --refine-hidden`'s:
-reach.neuron_bounds.refine_hidden_bounds with reach.relu_bab.neuron_prover), one hidden layer at
+reach.neuron_bounds.refine_hidden_bounds with reach.relu_bab.NeuronProver), one hidden layer at
 a time: each neuron the bounds call unstable gets its bounds tried near its attacked range
 (widened by `--slack` of its width), each by a ReLU search on the network cut after it with the
 earlier layers' refined bounds given (`--refine-leaves` subdomains per bound, verify's default,
@@ -50,7 +50,7 @@ from reach.domains.deeppoly import DeepPoly  # noqa: E402
 from reach.network import Network  # noqa: E402
 from reach.neuron_bounds import attacked_ranges, cut_after, refine_hidden_bounds  # noqa: E402
 from reach.onnx import load_onnx  # noqa: E402
-from reach.relu_bab import neuron_prover, tighten_hidden  # noqa: E402
+from reach.relu_bab import NeuronProver, tighten_hidden  # noqa: E402
 from reach.vnnlib import read_vnnlib  # noqa: E402
 from verify.decide import REFINE_LEAVES_CAP_S, Options  # noqa: E402
 
@@ -116,14 +116,14 @@ def refine_layers(net: Network, box: reach.Box, prop: reach.LinearProperty, res:
     """`--refine`: what `verify --refine-hidden` does to hidden layers `layers`, one layer at a
     time so that the property's lowest row bound (sound: > 0 proves the box) can be read after
     each: reach.neuron_bounds.refine_hidden_bounds with the prover of check_relu(refine_hidden=)
-    (reach.relu_bab.neuron_prover), from tighten_hidden's bounds, without the time share verify
+    (reach.relu_bab.NeuronProver), from tighten_hidden's bounds, without the time share verify
     gives it. Returns the library's row per layer, with the lowest row bound before and after,
     and the refined bounds (DeepPoly's `given`). `native`: DeepPoly's kernel where it builds
     (verify's default domain), else the torch code."""
     spec = net.with_spec(prop.C)
     one = reach.Box(box.lower.unsqueeze(0), box.upper.unsqueeze(0))
     dom = DeepPoly(sound=True, native=native)
-    prove = neuron_prover(box, dom, leaves, native=native)
+    prove = NeuronProver(box, dom.dtype, leaves, native=native)
     given, out, gen, t_all = res["known"], [], torch.Generator().manual_seed(0), time.perf_counter()
     before = float(dom.run(spec, one, given=given).output.lower[0].min())  # over tighten_hidden's bounds alone
     for i in layers:

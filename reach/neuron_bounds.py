@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import multiprocessing
 import pickle
-import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -165,10 +164,10 @@ def _tries_everywhere(prove: Prover, tasks, earlier, per_bound: float, wall_dead
                for cut, sides in tasks]
     try:
         return [f.result() for f in futures]
-    except BaseException:  # verify's hard alarm, a broken worker: nothing queued is left to run
+    except BaseException as e:  # verify's hard alarm, a broken worker: nothing queued is left to run
         for f in futures:
             f.cancel()
-        if isinstance(sys.exc_info()[1], BrokenProcessPool):
+        if isinstance(e, BrokenProcessPool):
             _POOL["pool"] = None
         raise
 

@@ -553,23 +553,18 @@ class NeuronProver:
         return f"NeuronProver(leaves={self.leaves}, dtype={self.dtype}, {self.domain_options})"
 
 
-def neuron_prover(input_box: Box, dom: DeepPoly, leaves: int | None = None, **domain_options) -> NeuronProver:
-    """NeuronProver with `dom`'s dtype."""
-    return NeuronProver(input_box, dom.dtype, leaves, **domain_options)
-
-
 def _refined(network, spec, input_box, known, layers, dom, domain_options, stats, per_bound, slack, iters, end,
              leaves=None, workers=1):
     """check_relu(refine_hidden=): `known` with hidden layers `layers` refined per neuron
-    (reach.neuron_bounds), each bound proved by `neuron_prover`; within REFINE_SHARE of the time
+    (reach.neuron_bounds), each bound proved by `NeuronProver`; within REFINE_SHARE of the time
     to `end`; each search stops at `per_bound` seconds or `leaves` subdomains; in `workers`
     processes."""
     from .neuron_bounds import refine_hidden_bounds  # it imports this module
 
     t = time.perf_counter()
     deadline = None if end is None else t + REFINE_SHARE * max(0.0, end - t)
-    refined, rows = refine_hidden_bounds(network, spec, input_box, known, layers,
-                                         neuron_prover(input_box, dom, leaves, **domain_options), per_bound=per_bound,
+    prove = NeuronProver(input_box, dom.dtype, leaves, **domain_options)
+    refined, rows = refine_hidden_bounds(network, spec, input_box, known, layers, prove, per_bound=per_bound,
                                          slack=slack, deadline=deadline, dom=dom, iters=iters, workers=workers)
     stats["refine_s"] = round(time.perf_counter() - t, 3)
     stats["refined"] = rows

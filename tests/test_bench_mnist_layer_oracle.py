@@ -103,7 +103,7 @@ def test_refined_bounds_enclose_the_exact_ranges_and_some_are_tighter():
 
 
 def test_a_planted_search_that_proves_every_bound_is_caught(monkeypatch):
-    monkeypatch.setattr(bench, "neuron_prover", lambda *a, **k: (lambda cut, prop, hidden, seconds: True))
+    monkeypatch.setattr(bench, "NeuronProver", lambda *a, **k: (lambda cut, prop, hidden, seconds: True))
     assert sum(_refined(seed, 0.0)[-1] for seed in range(3)) >= 1  # the enclosure check above would fail
 
 
